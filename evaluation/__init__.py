@@ -1,0 +1,1 @@
+"""evaluation: rollouts, metrics, comparison tables, plots, and the ``vfp`` CLI."""

@@ -1,0 +1,142 @@
+"""Plots people would rather look at: trajectories over a task map, mode histograms."""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+
+def _pyplot():
+    import matplotlib
+
+    matplotlib.use("Agg")  # headless; never opens a window
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def _mode_colour(mode: int, num_modes: int):
+    plt = _pyplot()
+    if mode < 0:
+        return (0.55, 0.55, 0.55, 0.6)
+    cmap = plt.get_cmap("tab20" if num_modes <= 20 else "gist_rainbow")
+    return cmap(mode / max(1, num_modes - (0 if num_modes <= 20 else 1)))
+
+
+def _save(fig, path: str | Path) -> Path:
+    fig.tight_layout()
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=110)
+    _pyplot().close(fig)
+    return path
+
+
+def draw_map(ax, geometry: Mapping[str, Any]) -> None:
+    """Obstacles, finish line and start of a 2-D task (``env.unwrapped.map_geometry()``)."""
+    plt = _pyplot()
+    for x, y, r in geometry.get("circles", []):
+        ax.add_patch(plt.Circle((x, y), r, color=(0.8, 0.15, 0.15), zorder=3))
+    if "finish_y" in geometry:
+        ax.axhline(geometry["finish_y"], color="green", lw=1.5, ls="--", zorder=1)
+    if "start" in geometry:
+        ax.plot(*geometry["start"], marker="o", color="navy", ms=5, zorder=4)
+    ax.set_xlim(*geometry["xlim"])
+    ax.set_ylim(*geometry["ylim"])
+    ax.set_aspect("equal")
+    ax.set_xticks([])
+    ax.set_yticks([])
+
+
+def plot_trajectory_panels(
+    panels: Sequence[Mapping[str, Any]],
+    geometry: Mapping[str, Any],
+    path: str | Path,
+    num_modes: int,
+    suptitle: str | None = None,
+) -> Path:
+    """One panel per entry of ``panels``; each entry has ``title``, ``trajectories`` (list of
+    [T, 2] xy arrays), ``colours_by`` (one int per trajectory: mode, or expert id), optional
+    ``colour_count`` (number of distinct ids, default ``num_modes``), ``label`` for the legend
+    and ``failed`` (bools: failed rollouts are drawn dashed)."""
+    plt = _pyplot()
+    n = len(panels)
+    fig, axes = plt.subplots(1, n, figsize=(3.6 * n, 4.2), squeeze=False)
+    for ax, panel in zip(axes[0], panels, strict=True):
+        draw_map(ax, geometry)
+        count = panel.get("colour_count", num_modes)
+        failed = panel.get("failed", [False] * len(panel["trajectories"]))
+        for traj, cid, bad in zip(panel["trajectories"], panel["colours_by"], failed, strict=True):
+            traj = np.asarray(traj)
+            colour = (0.1, 0.1, 0.1, 0.8) if bad else _mode_colour(int(cid), count)
+            ax.plot(
+                traj[:, 0], traj[:, 1], color=colour, lw=0.9, alpha=0.75, ls=":" if bad else "-"
+            )
+        ax.set_title(panel["title"], fontsize=9)
+        if panel.get("label"):
+            ax.set_xlabel(panel["label"], fontsize=8)
+    if suptitle:
+        fig.suptitle(suptitle, fontsize=10)
+    return _save(fig, path)
+
+
+def plot_mode_histograms(
+    counts: Mapping[str, Sequence[int]], mode_names: Sequence[str], path: str | Path, title: str
+) -> Path:
+    """Grouped bar chart: how often each policy (key) ended in each mode."""
+    plt = _pyplot()
+    names = list(counts)
+    k = len(mode_names)
+    width = 0.8 / max(1, len(names))
+    fig, ax = plt.subplots(figsize=(max(6, 0.38 * k + 2), 3.4))
+    for i, name in enumerate(names):
+        c = np.asarray(counts[name], dtype=float)
+        ax.bar(np.arange(k) + i * width, c, width=width, label=name)
+    ax.set_xticks(np.arange(k) + 0.4 - width / 2)
+    ax.set_xticklabels(mode_names, rotation=70, fontsize=7, ha="right")
+    ax.set_ylabel("successful rollouts")
+    ax.set_title(title, fontsize=10)
+    ax.legend(fontsize=8)
+    return _save(fig, path)
+
+
+def plot_dataset(dataset_id: str, path: str | Path, max_episodes: int | None = None) -> Path:
+    """All demo trajectories of a 2-D task dataset over its map, coloured by demo mode."""
+    import vfp_envs  # noqa: F401
+    from demos import load_minari
+
+    data = load_minari(dataset_id)
+    env = data.recover_environment()
+    unwrapped = env.unwrapped
+    if not hasattr(unwrapped, "map_geometry"):
+        raise ValueError(
+            f"{dataset_id!r} was recorded on {env.spec.id if env.spec else env}, which has no 2-D "
+            "map to draw (only tasks with map_geometry(), e.g. vfp/Avoiding-v0)"
+        )
+    geometry = unwrapped.map_geometry()
+    lo, hi = geometry["xy_slice"]
+    trajs, modes = [], []
+    for i, ep in enumerate(data.iterate_episodes()):
+        if max_episodes is not None and i >= max_episodes:
+            break
+        trajs.append(np.asarray(ep.observations)[:, lo:hi])
+        info = ep.infos or {}
+        modes.append(int(np.asarray(info.get("demo_mode", info.get("mode", [-1])))[-1]))
+    num_modes = unwrapped.num_modes
+    env.close()
+    present = len(set(m for m in modes if m >= 0))
+    return plot_trajectory_panels(
+        [
+            {
+                "title": f"{dataset_id}: {len(trajs)} demos, {present}/{num_modes} modes",
+                "trajectories": trajs,
+                "colours_by": modes,
+            }
+        ],
+        geometry,
+        path,
+        num_modes,
+    )

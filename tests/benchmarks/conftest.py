@@ -1,0 +1,35 @@
+"""Benchmarks report ratios against a baseline measured in the same run (never asserted)."""
+
+from __future__ import annotations
+
+import os
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+_MEDIANS: dict[str, float] = {}
+_RATIOS: list[tuple[str, str, str, float | None]] = []
+
+
+def record(benchmark, key: str) -> None:
+    """Remember ``benchmark``'s median (seconds) under ``key``."""
+    stats = getattr(benchmark, "stats", None)
+    if stats is not None and getattr(stats, "stats", None) is not None:
+        _MEDIANS[key] = stats.stats.median
+
+
+def ratio(name: str, numerator: str, denominator: str, target: float | None = None) -> None:
+    """Print ``numerator / denominator`` (of recorded medians) at the end of the session."""
+    _RATIOS.append((name, numerator, denominator, target))
+
+
+def pytest_terminal_summary(terminalreporter):
+    lines = []
+    for name, num, den, target in _RATIOS:
+        if num in _MEDIANS and den in _MEDIANS:
+            value = _MEDIANS[num] / _MEDIANS[den]
+            goal = f" (target {target})" if target is not None else ""
+            lines.append(f"  {name}: {value:.3f}{goal}")
+    if lines:
+        terminalreporter.write_line("benchmark ratios (medians, same run):")
+        for line in lines:
+            terminalreporter.write_line(line)

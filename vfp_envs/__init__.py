@@ -1,0 +1,25 @@
+"""vfp_envs: multi-modal MuJoCo tasks for imitation learning, registered under ``vfp/``.
+
+``import vfp_envs`` registers every id; ``gym.make("vfp_envs:vfp/Avoiding-v0")`` works without
+the import. Entry points are strings so async vector envs and Minari can rebuild the envs.
+"""
+
+from __future__ import annotations
+
+import gymnasium as gym
+
+from vfp_envs.avoiding import AvoidingEnv
+
+__all__ = ["AvoidingEnv", "ENV_IDS"]
+
+#: id -> (entry point, max_episode_steps)
+_REGISTRY = {
+    "vfp/Avoiding-v0": ("vfp_envs.avoiding:AvoidingEnv", 200),
+}
+
+for _env_id, (_entry_point, _max_steps) in _REGISTRY.items():
+    if _env_id not in gym.registry:
+        gym.register(id=_env_id, entry_point=_entry_point, max_episode_steps=_max_steps)
+
+#: Every environment id this package registers.
+ENV_IDS = tuple(_REGISTRY)

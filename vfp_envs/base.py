@@ -1,0 +1,122 @@
+"""Shared machinery for the suite's MuJoCo environments.
+
+Every ``vfp/*`` environment follows one contract (DESIGN.md, "Environments"): flat float32 Box
+spaces, ``info["is_success"]`` and ``info["mode"]`` on every step (reset included), all
+randomness from ``self.np_random``, a renderer created lazily on the first ``render()`` call so
+that async vector envs can pickle the env, and bad actions rejected *before* the simulator is
+touched.
+"""
+
+from __future__ import annotations
+
+import math
+from importlib import resources
+from typing import Any, ClassVar
+
+import gymnasium as gym
+import mujoco
+import numpy as np
+
+
+def load_model(asset_name: str) -> mujoco.MjModel:
+    """Load an MJCF model shipped in ``vfp_envs/assets``."""
+    path = resources.files("vfp_envs") / "assets" / asset_name
+    with resources.as_file(path) as file:
+        return mujoco.MjModel.from_xml_path(str(file))
+
+
+class MujocoTaskEnv(gym.Env):
+    """Base class of the suite's MuJoCo tasks: model, stepping, validation and rendering.
+
+    Subclasses build the observation, success and mode logic; this class owns the simulator.
+    It is deliberately leaner than Gymnasium's ``MujocoEnv`` (one ``mj_step`` call per env step
+    with ``nstep=frame_skip``, no per-step allocations beyond the observation) because
+    benchmark-scale rollouts are dominated by per-step Python overhead.
+
+    Args:
+        asset: MJCF file name inside ``vfp_envs/assets``.
+        frame_skip: physics steps per env step.
+        render_mode: ``None`` or ``"rgb_array"``.
+        width, height: size of rendered frames in pixels.
+        camera: name of the MJCF camera used for ``rgb_array`` frames.
+    """
+
+    metadata: ClassVar[dict[str, Any]] = {"render_modes": ["rgb_array"], "render_fps": 100}
+    #: Number of behaviour modes of the task; set by subclasses.
+    num_modes: int = 0
+    #: Readable name of every mode id ``0 .. num_modes - 1``.
+    mode_names: tuple[str, ...] = ()
+
+    def __init__(
+        self,
+        asset: str,
+        frame_skip: int,
+        render_mode: str | None = None,
+        width: int = 480,
+        height: int = 480,
+        camera: str = "top",
+    ) -> None:
+        if render_mode is not None and render_mode not in self.metadata["render_modes"]:
+            raise ValueError(
+                f"render_mode={render_mode!r} is not supported; expected one of "
+                f"{self.metadata['render_modes']} or None"
+            )
+        self.model = load_model(asset)
+        self.data = mujoco.MjData(self.model)
+        # Cached views: attribute access on MjData builds a new array each time.
+        self._qpos, self._ctrl = self.data.qpos, self.data.ctrl
+        self.frame_skip = int(frame_skip)
+        self.dt = self.model.opt.timestep * self.frame_skip
+        self.metadata = {**self.metadata, "render_fps": int(round(1.0 / self.dt))}
+        self.render_mode = render_mode
+        self.width, self.height, self.camera = width, height, camera
+        self._renderer: mujoco.Renderer | None = None
+
+    # -- validation -------------------------------------------------------------------------
+    def _validate_action(self, action: Any) -> list[float]:
+        """Return ``action`` as a list of floats, or raise ``ValueError`` (simulator untouched)."""
+        expected = self.action_space.shape
+        shape = action.shape if type(action) is np.ndarray else np.shape(action)
+        if shape != expected:
+            raise ValueError(
+                f"action has shape {shape}; expected {expected} ({type(self).__name__} action "
+                f"space {self.action_space})"
+            )
+        values = np.asarray(action, dtype=np.float64).ravel().tolist()
+        if not all(map(math.isfinite, values)):
+            raise ValueError(f"action {values} contains NaN or inf; the state was not changed")
+        return values
+
+    # -- simulation -------------------------------------------------------------------------
+    def _simulate(self) -> None:
+        mujoco.mj_step(self.model, self.data, nstep=self.frame_skip)
+
+    def _reset_simulation(self) -> None:
+        mujoco.mj_resetData(self.model, self.data)
+
+    # -- rendering --------------------------------------------------------------------------
+    def render(self) -> np.ndarray | None:
+        """Return an ``(height, width, 3)`` uint8 frame from the task camera (``rgb_array``)."""
+        if self.render_mode is None:
+            gym.logger.warn("render() called with render_mode=None; pass render_mode='rgb_array'")
+            return None
+        if self._renderer is None:
+            self._renderer = mujoco.Renderer(self.model, height=self.height, width=self.width)
+        self._renderer.update_scene(self.data, camera=self.camera)
+        return self._renderer.render()
+
+    def close(self) -> None:
+        if self._renderer is not None:
+            self._renderer.close()
+            self._renderer = None
+
+    def __getstate__(self) -> dict[str, Any]:
+        # A live GL context cannot be pickled; async vector envs rebuild it lazily.
+        state = self.__dict__.copy()
+        state["_renderer"] = None
+        del state["_qpos"], state["_ctrl"]
+        return state
+
+    def __setstate__(self, state: dict[str, Any]) -> None:
+        self.__dict__.update(state)
+        self._qpos, self._ctrl = self.data.qpos, self.data.ctrl
