@@ -47,10 +47,102 @@ def cmd_demos_plot(args: argparse.Namespace) -> int:
     return 0
 
 
+def _overrides(pairs: list[str] | None) -> dict:
+    return _env_kwargs(pairs)
+
+
+def cmd_train(args: argparse.Namespace) -> int:
+    from evaluation.compare import train_policy
+
+    policy, _ = train_policy(
+        args.policy,
+        args.dataset,
+        args.out,
+        steps=args.steps,
+        seed=args.seed,
+        preset=args.preset,
+        batch_size=args.batch_size,
+        resume=args.resume,
+        device=args.device,
+        overrides=_overrides(args.set),
+    )
+    print(f"trained {args.policy} -> {args.out} (load with policies.load_policy)")
+    return 0
+
+
+def cmd_eval(args: argparse.Namespace) -> int:
+    from evaluation.evaluate import evaluate
+
+    ckpts = args.checkpoint
+    result = evaluate(
+        ckpts if len(ckpts) > 1 else ckpts[0],
+        args.env,
+        n_episodes=args.episodes,
+        seed=args.seed,
+        num_envs=args.num_envs,
+        env_kwargs=_env_kwargs(args.env_kwargs),
+    )
+    print(result.summary())
+    out = args.out or Path(ckpts[0]) / "eval.json"
+    print(f"wrote {result.save_json(out)}")
+    return 0
+
+
+def cmd_compare(args: argparse.Namespace) -> int:
+    from evaluation.compare import compare
+
+    checkpoints = {}
+    for item in args.checkpoints or []:
+        if "=" not in item:
+            raise ValueError(f"--checkpoints expects policy=DIR[,DIR...], got {item!r}")
+        name, dirs = item.split("=", 1)
+        checkpoints[name] = dirs.split(",")
+    compare(
+        env_id=args.env,
+        policies=[p.strip() for p in args.policies.split(",") if p.strip()],
+        protocol=args.protocol,
+        train_seeds=args.train_seeds,
+        train_steps=args.train_steps,
+        checkpoints=checkpoints,
+        video=args.video,
+        out=args.out,
+        preset=args.preset,
+        dataset_id=args.dataset,
+        n_episodes=args.episodes,
+        device=args.device,
+    )
+    return 0
+
+
+def cmd_diagnose(args: argparse.Namespace) -> int:
+    from evaluation.diagnose import diagnose, format_report
+
+    env_id = args.env
+    if env_id is None:
+        from demos import load_minari
+
+        spec = load_minari(args.dataset).spec.env_spec
+        env_id = spec.id if spec is not None else None
+    report = diagnose(args.checkpoint, args.dataset, n_windows=args.windows, env_id=env_id)
+    text = format_report(report)
+    print(text)
+    out = args.out or Path(args.checkpoint) / "diagnose.json"
+    out.write_text(text)
+    print(f"wrote {out}")
+    return 0
+
+
+def cmd_ablate(args: argparse.Namespace) -> int:
+    from evaluation.ablate import ablate
+
+    ablate(args.env, out=args.out, train_steps=args.train_steps, n_episodes=args.episodes)
+    return 0
+
+
 def cmd_quickstart(args: argparse.Namespace) -> int:
     from evaluation.quickstart import quickstart
 
-    quickstart(out=args.out)
+    quickstart(out=args.out, train_steps=args.train_steps, n_episodes=args.episodes)
     return 0
 
 
@@ -78,8 +170,63 @@ def build_parser() -> argparse.ArgumentParser:
     pl.add_argument("--max-episodes", type=int, default=None)
     pl.set_defaults(func=cmd_demos_plot)
 
+    t = sub.add_parser("train", help="train one policy on a Minari dataset")
+    t.add_argument("--policy", required=True, help="dp | fp | fm | vfp")
+    t.add_argument("--dataset", required=True, help="Minari dataset id")
+    t.add_argument("--preset", default="d3il", help="d3il | paper")
+    t.add_argument("--steps", type=int, default=6000)
+    t.add_argument("--batch-size", type=int, default=256)
+    t.add_argument("--seed", type=int, default=0)
+    t.add_argument("--out", type=Path, required=True, help="checkpoint directory")
+    t.add_argument("--resume", action="store_true", help="continue from --out's train state")
+    t.add_argument("--device", default=None, help="cuda | cpu (default: cuda if available)")
+    t.add_argument("--set", nargs="*", metavar="FIELD=VALUE", help="config overrides")
+    t.set_defaults(func=cmd_train)
+
+    e = sub.add_parser("eval", help="evaluate checkpoint(s) on an env")
+    e.add_argument("--checkpoint", nargs="+", required=True, help="one dir, or one per seed")
+    e.add_argument("--env", required=True, help="any registered Gymnasium id with Box spaces")
+    e.add_argument("--episodes", type=int, default=100)
+    e.add_argument("--seed", type=int, default=10_000, help="evaluation seed (shared)")
+    e.add_argument("--num-envs", type=int, default=None)
+    e.add_argument("--env-kwargs", nargs="*", metavar="KEY=VALUE")
+    e.add_argument("--out", type=Path, default=None, help="JSON path (default CKPT/eval.json)")
+    e.set_defaults(func=cmd_eval)
+
+    c = sub.add_parser("compare", help="train and compare policies on the same seeds")
+    c.add_argument("--env", default="vfp/Avoiding-v0")
+    c.add_argument("--policies", default="dp,fp,vfp")
+    c.add_argument("--protocol", default="quickstart", help="quickstart | paper")
+    c.add_argument("--train-seeds", type=int, default=None)
+    c.add_argument("--train-steps", type=int, default=None)
+    c.add_argument("--checkpoints", nargs="*", metavar="POLICY=DIR[,DIR]")
+    c.add_argument("--video", action="store_true", help="write a short mp4 per policy")
+    c.add_argument("--out", type=Path, default=Path("runs/compare"))
+    c.add_argument("--preset", default="d3il")
+    c.add_argument("--dataset", default=None, help="default vfp/<task>/scripted-v0")
+    c.add_argument("--episodes", type=int, default=None, help="evaluation rollouts")
+    c.add_argument("--device", default=None)
+    c.set_defaults(func=cmd_compare)
+
+    d = sub.add_parser("diagnose", help="why a VFP works or not (latents, gate, modes)")
+    d.add_argument("checkpoint", type=Path)
+    d.add_argument("--dataset", required=True, help="Minari dataset id it was trained on")
+    d.add_argument("--env", default=None, help="env id (default: the dataset's)")
+    d.add_argument("--windows", type=int, default=1024)
+    d.add_argument("--out", type=Path, default=None)
+    d.set_defaults(func=cmd_diagnose)
+
+    a = sub.add_parser("ablate", help="VFP ablations: OT, MoE, K, OT weight (paper Fig. 5)")
+    a.add_argument("--env", default="vfp/Avoiding-v0")
+    a.add_argument("--out", type=Path, default=Path("runs/ablate"))
+    a.add_argument("--train-steps", type=int, default=None)
+    a.add_argument("--episodes", type=int, default=None)
+    a.set_defaults(func=cmd_ablate)
+
     q = sub.add_parser("quickstart", help="the main job on vfp/Avoiding-v0, minutes on a laptop")
     q.add_argument("--out", type=Path, default=Path("runs/quickstart"))
+    q.add_argument("--train-steps", type=int, default=None, help="override (for smoke runs)")
+    q.add_argument("--episodes", type=int, default=None, help="override evaluation rollouts")
     q.set_defaults(func=cmd_quickstart)
     return parser
 

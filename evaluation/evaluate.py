@@ -276,7 +276,7 @@ def _evaluate_one(
             import policies
 
             policy.eval()
-            agent = policies.ActionChunkController(policy, num_envs=num_envs)
+            agent = policies.ActionChunkController(policy, num_envs=num_envs, seed=seed)
             label, policy_obj = name or default_name, policy
         probe = gym.make(env_id, **env_kwargs)
         num_modes = int(getattr(probe.unwrapped, "num_modes", 0) or 0)
@@ -350,7 +350,7 @@ def _rollouts(env, agent, n_episodes, seed, per_context, progress, label) -> lis
     bar = tqdm(total=n_episodes, desc=f"eval {label}", unit="ep", disable=not progress)
     while len(done) < n_episodes:
         actions = agent.act(obs)
-        chosen = getattr(agent, "last_expert", None)
+        chosen = getattr(agent, "last_info", {}).get("expert")
         obs, reward, terminated, truncated, info = env.step(actions)
         ended = np.zeros(n, dtype=bool)
         for i in range(n):

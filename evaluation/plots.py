@@ -59,10 +59,13 @@ def plot_trajectory_panels(
     suptitle: str | None = None,
 ) -> Path:
     """One panel per entry of ``panels``; each entry has ``title``, ``trajectories`` (list of
-    [T, 2] xy arrays), ``colours_by`` (one int per trajectory: mode, or expert id), optional
+    [T, 2] xy arrays), ``colours_by`` (per trajectory one int - its mode - or an int array with
+    one id per point, e.g. the expert that planned each step), optional
     ``colour_count`` (number of distinct ids, default ``num_modes``), ``label`` for the legend
     and ``failed`` (bools: failed rollouts are drawn dashed)."""
     plt = _pyplot()
+    from matplotlib.collections import LineCollection
+
     n = len(panels)
     fig, axes = plt.subplots(1, n, figsize=(3.6 * n, 4.2), squeeze=False)
     for ax, panel in zip(axes[0], panels, strict=True):
@@ -71,10 +74,16 @@ def plot_trajectory_panels(
         failed = panel.get("failed", [False] * len(panel["trajectories"]))
         for traj, cid, bad in zip(panel["trajectories"], panel["colours_by"], failed, strict=True):
             traj = np.asarray(traj)
-            colour = (0.1, 0.1, 0.1, 0.8) if bad else _mode_colour(int(cid), count)
-            ax.plot(
-                traj[:, 0], traj[:, 1], color=colour, lw=0.9, alpha=0.75, ls=":" if bad else "-"
-            )
+            ids = np.atleast_1d(np.asarray(cid))
+            if bad:
+                ax.plot(traj[:, 0], traj[:, 1], color=(0.1, 0.1, 0.1, 0.8), lw=0.9, ls=":")
+            elif len(ids) == 1:
+                colour = _mode_colour(int(ids[0]), count)
+                ax.plot(traj[:, 0], traj[:, 1], color=colour, lw=0.9, alpha=0.75)
+            else:  # one id per point (e.g. the expert that planned each step): coloured segments
+                segments = np.stack([traj[:-1, :2], traj[1:, :2]], axis=1)
+                colours = [_mode_colour(int(i), count) for i in ids[: len(segments)]]
+                ax.add_collection(LineCollection(segments, colors=colours, lw=0.9, alpha=0.75))
         ax.set_title(panel["title"], fontsize=9)
         if panel.get("label"):
             ax.set_xlabel(panel["label"], fontsize=8)

@@ -4,20 +4,31 @@ from __future__ import annotations
 
 from pathlib import Path
 
-#: Demonstrations the quickstart trains on.
-QUICKSTART_EPISODES = 200
 QUICKSTART_ENV = "vfp/Avoiding-v0"
 
 
-def quickstart(out: str | Path = "runs/quickstart") -> dict:
-    """Generate the Avoiding demos (if absent) and write their trajectory plot."""
-    import demos
+def quickstart(
+    out: str | Path = "runs/quickstart",
+    train_steps: int | None = None,
+    n_episodes: int | None = None,
+    progress: bool = True,
+):
+    """Generate the Avoiding demos (if absent), plot them, train DP, FlowPolicy and VFP with
+    the ``d3il`` preset on the quickstart budget, evaluate all on the same seeds, print the
+    table and write ``results.json`` and the trajectory plot into ``out``."""
+    from evaluation.compare import PROTOCOLS, compare, ensure_dataset
     from evaluation.plots import plot_dataset
 
     out = Path(out)
-    dataset_id = demos.default_dataset_id(QUICKSTART_ENV)
-    if not demos.dataset_path(dataset_id).exists():
-        print(demos.generate_dataset(QUICKSTART_ENV, QUICKSTART_EPISODES, seed=0).format())
-    plot = plot_dataset(dataset_id, out / "demos.png")
-    print(f"demo trajectories: {plot}")
-    return {"dataset_id": dataset_id, "demo_plot": str(plot)}
+    dataset_id = ensure_dataset(QUICKSTART_ENV, None, PROTOCOLS["quickstart"])
+    print(f"demo trajectories: {plot_dataset(dataset_id, out / 'demos.png')}")
+    return compare(
+        QUICKSTART_ENV,
+        ("dp", "fp", "vfp"),
+        protocol="quickstart",
+        train_steps=train_steps,
+        n_episodes=n_episodes,
+        out=out,
+        dataset_id=dataset_id,
+        progress=progress,
+    )

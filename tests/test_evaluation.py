@@ -116,3 +116,39 @@ def test_bad_input_errors():
         evaluate("expert", "vfp/Avoiding-v0", n_episodes=0)
     with pytest.raises(ValueError, match="unknown env id 'vfp/Nope-v0'"):
         evaluate("expert", "vfp/Nope-v0", n_episodes=1)
+
+
+# --- with policies ---------------------------------------------------------------------------
+
+
+def _tiny_policy(name: str, obs_dim: int = 3, action_dim: int = 1, seed: int = 0):
+    import torch
+
+    import policies
+
+    torch.manual_seed(seed)
+    stats = {
+        "obs": {"min": -np.ones(obs_dim), "max": np.ones(obs_dim)},
+        "action": {"min": -2 * np.ones(action_dim), "max": 2 * np.ones(action_dim)},
+    }
+    return policies.make_policy(
+        name, obs_dim=obs_dim, action_dim=action_dim, stats=stats, preset="d3il",
+        horizon=8, n_action_steps=4, mlp_width=32, mlp_depth=1,
+    )  # fmt: skip
+
+
+def test_two_policies_see_identical_initial_states():
+    # Pendulum-v1 has random starts and flat Box spaces: any registered id must work.
+    a = evaluate(_tiny_policy("fm"), "Pendulum-v1", n_episodes=4, seed=3, num_envs=2)
+    b = evaluate(_tiny_policy("dp", seed=1), "Pendulum-v1", n_episodes=4, seed=3, num_envs=2)
+    starts_a = [t[0] for t in a.trajectories]
+    starts_b = [t[0] for t in b.trajectories]
+    np.testing.assert_array_equal(starts_a, starts_b)
+    assert len({tuple(s) for s in starts_a}) == 4  # distinct contexts, shared by both policies
+    assert a.entropy is None and a.nfe == 1 and b.nfe == 10
+    assert a.latency_ms_median > 0 and a.active_parameters > 0
+
+
+def test_policy_for_another_env_is_refused():
+    with pytest.raises(ValueError, match="trained on another env"):
+        evaluate(_tiny_policy("fm", obs_dim=5, action_dim=2), "vfp/Avoiding-v0", n_episodes=1)

@@ -209,6 +209,16 @@ class AvoidingEnv(MujocoTaskEnv):
             "xy_slice": (2, 4),
         }
 
+    @staticmethod
+    def decision_point(observation: np.ndarray, mode: int) -> tuple[int, int]:
+        """(upcoming row 0..3, the gap the demo of ``mode`` takes there) for a rod position.
+
+        Used by ``vfp diagnose`` to measure how latents align with *local* decisions: row 3
+        means all rows are passed (no decision left, label -1).
+        """
+        row = sum(float(observation[3]) > y for y in ROW_Y)
+        return row, (mode_gaps(mode)[row] if row < 3 and mode >= 0 else -1)
+
     def observation_clearance(self, observations: np.ndarray) -> float:
         """Smallest rod-to-obstacle surface distance over a recorded observation sequence."""
         return float(self.obstacle_clearance(np.asarray(observations)[:, 2:4]).min())

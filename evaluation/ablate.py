@@ -1,0 +1,115 @@
+"""``vfp ablate``: the paper's ablations of VFP (Fig. 5) on one env, one budget, shared seeds."""
+
+from __future__ import annotations
+
+import json
+import time
+from pathlib import Path
+from typing import Any
+
+from evaluation.compare import PROTOCOLS, ensure_dataset, train_policy
+from evaluation.evaluate import EvalResult, evaluate
+
+
+def ablation_variants(num_experts=(1, 2, 4, 8), ot_weights=(0.01, 0.1, 1.0)) -> dict[str, dict]:
+    """Variant label -> VFP config overrides (the full model first; duplicates of the default
+    configuration are dropped, so K = default is the full model itself)."""
+    import policies
+
+    default = policies.make_policy("vfp", obs_dim=1, action_dim=1, preset="d3il").config
+    variants: dict[str, dict[str, Any]] = {
+        "VFP": {},
+        "w/o OT": {"use_ot": False},
+        "w/o MoE": {"use_moe": False},
+    }
+    for k in num_experts:
+        if k != default.num_experts:
+            variants[f"K={k}"] = {"num_experts": k}
+    for w in ot_weights:
+        if w != default.ot_weight:
+            variants[f"OT weight {w:g}"] = {"ot_weight": w, "use_ot": True}
+    return variants
+
+
+def ablate(
+    env_id: str = "vfp/Avoiding-v0",
+    out: str | Path = "runs/ablate",
+    train_steps: int | None = None,
+    n_episodes: int | None = None,
+    variants: dict[str, dict] | None = None,
+    seed: int = 0,
+    progress: bool = True,
+) -> dict[str, EvalResult]:
+    """Train every variant with the quickstart budget (or ``train_steps``), evaluate all on
+    the same seeds, print one table and write ``ablation.json`` and ``ablation.png``."""
+    proto = PROTOCOLS["quickstart"]
+    steps = train_steps or proto.steps_for("vfp")
+    episodes = n_episodes or proto.n_eval_episodes
+    out = Path(out)
+    variants = variants or ablation_variants()
+    dataset_id = ensure_dataset(env_id, None, proto)
+    start = time.perf_counter()
+    results: dict[str, EvalResult] = {}
+    dataset = None
+    for label, overrides in variants.items():
+        slug = label.lower().replace("/", "").replace(" ", "-").replace("=", "")
+        ckpt = out / "checkpoints" / slug
+        _, dataset = train_policy(
+            "vfp", dataset_id, ckpt, steps, seed=seed, batch_size=proto.batch_size,
+            overrides=overrides, progress=progress, dataset=dataset,
+        )  # fmt: skip
+        results[label] = evaluate(
+            str(ckpt), env_id, n_episodes=episodes, seed=proto.eval_seed, progress=progress,
+            name=label,
+        )  # fmt: skip
+        print(results[label].summary())
+    table = format_ablation(results)
+    print()
+    print(table)
+    plot = plot_ablation(results, out / "ablation.png", f"{env_id}: VFP ablations ({steps} steps)")
+    record = {
+        "env_id": env_id,
+        "train_steps": steps,
+        "n_episodes": episodes,
+        "eval_seed": proto.eval_seed,
+        "wall_time_s": time.perf_counter() - start,
+        "variants": {k: {"overrides": variants[k], **r.to_dict()} for k, r in results.items()},
+        "table": table,
+    }
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "ablation.json").write_text(json.dumps(record, indent=2))
+    print(f"wrote {out / 'ablation.json'} and {plot}")
+    return results
+
+
+def format_ablation(results: dict[str, EvalResult]) -> str:
+    lines = ["| variant | success | entropy | modes | latency ms | active params |"]
+    lines.append("|---|---|---|---|---|---|")
+    for label, r in results.items():
+        ent = "n/a" if r.entropy is None else f"{r.entropy:.2f}"
+        modes = f"{sum(1 for c in r.mode_counts if c > 0)}/{len(r.mode_counts)}"
+        lines.append(
+            f"| {label} | {r.success_rate:.2f} | {ent} | {modes} | "
+            f"{r.latency_ms_median:.2f} | {r.active_parameters / 1e6:.3f} M |"
+        )
+    return "\n".join(lines)
+
+
+def plot_ablation(results: dict[str, EvalResult], path: Path, title: str) -> Path:
+    """Grouped bars of success and entropy per variant (the paper's Fig. 5 layout)."""
+    import numpy as np
+
+    from evaluation.plots import _pyplot, _save
+
+    plt = _pyplot()
+    labels = list(results)
+    x = np.arange(len(labels))
+    fig, ax = plt.subplots(figsize=(max(6, 0.9 * len(labels) + 2), 3.6))
+    ax.bar(x - 0.2, [r.success_rate for r in results.values()], 0.4, label="success rate")
+    ax.bar(x + 0.2, [r.entropy or 0.0 for r in results.values()], 0.4, label="behaviour entropy")
+    ax.set_xticks(x)
+    ax.set_xticklabels(labels, rotation=30, ha="right", fontsize=8)
+    ax.set_ylim(0, 1.05)
+    ax.set_title(title, fontsize=10)
+    ax.legend(fontsize=8)
+    return _save(fig, path)

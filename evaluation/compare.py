@@ -1,0 +1,284 @@
+"""``vfp compare``: train (or load) several policies, evaluate them on the same seeds, and
+report the paper-style table, ``results.json``, trajectory and mode plots, and videos."""
+
+from __future__ import annotations
+
+import json
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from evaluation.evaluate import EvalResult, evaluate
+
+
+@dataclass(frozen=True)
+class Protocol:
+    """A comparison budget: demos, training steps, seeds and evaluation rollouts."""
+
+    name: str
+    n_demos: int
+    train_steps: int
+    train_seeds: int
+    n_eval_episodes: int
+    batch_size: int = 256
+    demo_seed: int = 0
+    eval_seed: int = 10_000
+    #: Per-policy training-step overrides (a method whose step costs more gets fewer steps).
+    policy_steps: dict[str, int] = field(default_factory=dict)
+
+    def steps_for(self, policy: str) -> int:
+        return self.policy_steps.get(policy, self.train_steps)
+
+
+PROTOCOLS = {
+    # <= 15 min on 2 CPU cores, demos included (vfp quickstart).
+    "quickstart": Protocol("quickstart", n_demos=200, train_steps=6000, train_seeds=1,
+                           n_eval_episodes=100),
+    # D3IL-like: more data, 3 training seeds, 480 evaluation rollouts; <= 60 min on 2 cores.
+    "paper": Protocol("paper", n_demos=480, train_steps=12000, train_seeds=3,
+                      n_eval_episodes=480),
+}  # fmt: skip
+
+POLICY_LABELS = {"dp": "DP", "fp": "FlowPolicy", "fm": "FM", "vfp": "VFP"}
+
+
+def ensure_dataset(env_id: str, dataset_id: str | None, protocol: Protocol) -> str:
+    """The dataset to train on, generated with the protocol's size if it does not exist."""
+    import demos
+
+    dataset_id = dataset_id or demos.default_dataset_id(env_id)
+    if not demos.dataset_path(dataset_id).exists():
+        summary = demos.generate_dataset(
+            env_id, protocol.n_demos, seed=protocol.demo_seed, dataset_id=dataset_id
+        )
+        print(summary.format().split("\n  mode")[0])
+    return dataset_id
+
+
+def train_policy(
+    name: str,
+    dataset_id: str,
+    out: str | Path,
+    steps: int,
+    seed: int = 0,
+    preset: str = "d3il",
+    batch_size: int = 256,
+    resume: bool = False,
+    device: str | None = None,
+    overrides: dict[str, Any] | None = None,
+    progress: bool = True,
+    dataset: Any = None,
+):
+    """Train policy ``name`` on a Minari dataset; the EMA policy ends up in ``out``."""
+    import demos
+    import policies
+
+    defaults = policies.make_policy(
+        name, obs_dim=1, action_dim=1, preset=preset, **(overrides or {})
+    )
+    cfg = defaults.config
+    if dataset is None or (dataset.n_obs_steps, dataset.horizon) != (cfg.n_obs_steps, cfg.horizon):
+        dataset = demos.SequenceDataset(
+            dataset_id, n_obs_steps=cfg.n_obs_steps, horizon=cfg.horizon,
+            n_action_steps=cfg.n_action_steps,
+        )  # fmt: skip
+    import torch
+
+    torch.manual_seed(seed)  # identical initial weights for the same seed
+    policy = policies.make_policy(
+        name, obs_dim=dataset.obs_dim, action_dim=dataset.action_dim, stats=dataset.stats,
+        preset=preset, **(overrides or {}),
+    )  # fmt: skip
+    train_cfg = policies.TrainConfig(
+        steps=steps, batch_size=batch_size, seed=seed, device=device, progress=progress
+    )
+    return policies.train(policy, dataset, train_cfg, out=out, resume=resume), dataset
+
+
+def format_table(results: dict[str, EvalResult]) -> str:
+    """The paper-style markdown table (Tables II/III): method, NFE, success, entropy, speed."""
+    lines = [
+        "| policy | NFE | success | entropy | modes | latency ms (p95) | active params |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    for key, r in results.items():
+        std = f" ± {r.success_std:.2f}" if r.success_std is not None else ""
+        ent_std = f" ± {r.entropy_std:.2f}" if r.entropy_std is not None else ""
+        ent = "n/a" if r.entropy is None else f"{r.entropy:.2f}{ent_std}"
+        nfe = (
+            "-"
+            if r.nfe is None
+            else str(r.nfe) + (f" (+{r.prior_nfe} prior)" if r.prior_nfe else "")
+        )
+        lat = (
+            "-"
+            if r.latency_ms_median is None
+            else f"{r.latency_ms_median:.2f} ({r.latency_ms_p95:.2f})"
+        )
+        params = "-" if r.active_parameters is None else f"{r.active_parameters / 1e6:.2f} M"
+        modes = f"{sum(1 for c in r.mode_counts if c > 0)}/{len(r.mode_counts)}"
+        lines.append(
+            f"| {POLICY_LABELS.get(key, key)} | {nfe} | {r.success_rate:.2f}{std} | {ent} | "
+            f"{modes} | {lat} | {params} |"
+        )
+    return "\n".join(lines)
+
+
+def write_plots(results: dict[str, EvalResult], env_id: str, out: Path, max_traj: int = 60):
+    """Trajectory panels (2-D tasks) and the mode-histogram chart; returns written paths."""
+    import gymnasium as gym
+
+    from evaluation.plots import plot_mode_histograms, plot_trajectory_panels
+
+    env = gym.make(env_id)
+    unwrapped = env.unwrapped
+    names = tuple(getattr(unwrapped, "mode_names", ()))
+    geometry = unwrapped.map_geometry() if hasattr(unwrapped, "map_geometry") else None
+    env.close()
+    paths = {}
+    if geometry is not None:
+        lo, hi = geometry["xy_slice"]
+        panels = []
+        for key, r in results.items():
+            trajs = [t[:, lo:hi] for t in r.trajectories[:max_traj]]
+            experts = r.chosen_experts[:max_traj]
+            by_expert = (
+                key == "vfp" and experts and max(int(e.max(initial=-1)) for e in experts) >= 0
+            )
+            if by_expert:
+                colours = [np.concatenate([e, e[-1:]]) for e in experts]  # one per point
+                count, label = max(int(e.max()) for e in experts) + 1, "colour: chosen expert"
+            else:
+                colours, count, label = r.episode_modes[:max_traj], len(names), "colour: mode"
+            ent = "n/a" if r.entropy is None else f"{r.entropy:.2f}"
+            panels.append({
+                "title": f"{POLICY_LABELS.get(key, key)}: success {r.success_rate:.2f}, "
+                         f"entropy {ent}",
+                "trajectories": trajs,
+                "colours_by": colours,
+                "colour_count": count,
+                "failed": [not s for s in r.episode_success[:max_traj]],
+                "label": label + " (dotted: failed)",
+            })  # fmt: skip
+        paths["trajectories"] = plot_trajectory_panels(
+            panels, geometry, out / "trajectories.png", len(names), suptitle=env_id
+        )
+    if names:
+        paths["modes"] = plot_mode_histograms(
+            {POLICY_LABELS.get(k, k): r.mode_counts for k, r in results.items()},
+            names,
+            out / "modes.png",
+            f"{env_id}: modes of successful rollouts",
+        )
+    return paths
+
+
+def compare(
+    env_id: str = "vfp/Avoiding-v0",
+    policies: Sequence[str] = ("dp", "fp", "vfp"),
+    protocol: str | Protocol = "quickstart",
+    train_seeds: int | None = None,
+    train_steps: int | None = None,
+    checkpoints: dict[str, list[str]] | None = None,
+    video: bool = False,
+    out: str | Path = "runs/compare",
+    preset: str = "d3il",
+    dataset_id: str | None = None,
+    n_episodes: int | None = None,
+    device: str | None = None,
+    overrides: dict[str, dict[str, Any]] | None = None,
+    progress: bool = True,
+) -> dict[str, EvalResult]:
+    """Train each policy (or load ``checkpoints[policy]``), evaluate all on the same seeds,
+    print the table, and write ``results.json``, checkpoints, plots (and videos) into ``out``."""
+    import policies as policy_zoo
+
+    proto = PROTOCOLS[protocol] if isinstance(protocol, str) else protocol
+    if isinstance(protocol, str) and protocol not in PROTOCOLS:
+        raise ValueError(f"unknown protocol {protocol!r}; expected one of {sorted(PROTOCOLS)}")
+    valid = sorted(policy_zoo.POLICY_NAMES)
+    for name in policies:
+        if name not in valid:
+            raise ValueError(f"unknown policy {name!r}; expected some of {valid}")
+    proto = replace(
+        proto,
+        train_seeds=train_seeds or proto.train_seeds,
+        n_eval_episodes=n_episodes or proto.n_eval_episodes,
+    )
+    if train_steps:
+        proto = replace(proto, train_steps=train_steps, policy_steps={})
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    checkpoints = checkpoints or {}
+    start = time.perf_counter()
+    needs_data = any(name not in checkpoints for name in policies)
+    dataset_id = ensure_dataset(env_id, dataset_id, proto) if needs_data else dataset_id
+    results: dict[str, EvalResult] = {}
+    timings: dict[str, float] = {}
+    dataset = None
+    for name in policies:
+        t0 = time.perf_counter()
+        if name in checkpoints:
+            trained = list(checkpoints[name])
+        else:
+            trained = []
+            for k in range(proto.train_seeds):
+                suffix = f"-seed{k}" if proto.train_seeds > 1 else ""
+                ckpt = out / "checkpoints" / f"{name}{suffix}"
+                _, dataset = train_policy(
+                    name, dataset_id, ckpt, proto.steps_for(name), seed=k, preset=preset,
+                    batch_size=proto.batch_size, device=device,
+                    overrides=(overrides or {}).get(name), progress=progress, dataset=dataset,
+                )  # fmt: skip
+                trained.append(str(ckpt))
+        timings[f"{name}_train_s"] = time.perf_counter() - t0
+        results[name] = evaluate(
+            trained if len(trained) > 1 else trained[0], env_id,
+            n_episodes=proto.n_eval_episodes, seed=proto.eval_seed, progress=progress, name=name,
+        )  # fmt: skip
+        print(results[name].summary())
+    wall = time.perf_counter() - start
+    table = format_table(results)
+    print()
+    print(table)
+    paths = write_plots(results, env_id, out)
+    if video:
+        import policies as zoo
+        from evaluation.video import record_video
+
+        for name in results:
+            ckpt = checkpoints.get(name, [None])[0] or str(
+                out / "checkpoints" / _first(name, proto)
+            )
+            agent = zoo.ActionChunkController(zoo.load_policy(ckpt), num_envs=1)
+            paths[f"video_{name}"] = record_video(
+                agent, env_id, out / f"video_{name}.mp4", seed=proto.eval_seed
+            )
+    record = {
+        "env_id": env_id,
+        "protocol": proto.name,
+        "dataset_id": dataset_id,
+        "preset": preset,
+        "train_steps": {n: proto.steps_for(n) for n in policies if n not in checkpoints},
+        "train_seeds": proto.train_seeds,
+        "eval_seed": proto.eval_seed,
+        "wall_time_s": wall,
+        "timings_s": timings,
+        "policies": {name: r.to_dict() for name, r in results.items()},
+        "table": table,
+        "plots": {k: str(v) for k, v in paths.items()},
+    }
+    (out / "results.json").write_text(json.dumps(record, indent=2))
+    print(f"\nwrote {out / 'results.json'}")
+    for key, path in paths.items():
+        print(f"{key}: {path}")
+    print(f"wall time {wall / 60:.1f} min")
+    return results
+
+
+def _first(name: str, proto: Protocol) -> str:
+    return f"{name}-seed0" if proto.train_seeds > 1 else name

@@ -1,0 +1,356 @@
+"""One trainer for every policy: AdamW, warm-up + cosine LR, EMA, exact checkpoint/resume.
+
+``train(policy, dataset, TrainConfig(...), out="runs/x")`` samples batches with a numpy
+Generator seeded from ``config.seed`` (vectorised ``dataset.get_batch``, no DataLoader workers),
+so the same seed and initial weights give identical weights on CPU. ``out/`` is a loadable
+checkpoint of the EMA policy (``load_policy(out)``) plus ``out/train_state/`` holding model,
+optimiser, EMA, scheduler and RNG states (safetensors + JSON, no pickle); ``resume=True``
+continues exactly: resuming at step N and training to N + M gives the weights of an
+uninterrupted N + M run, bit for bit on CPU.
+"""
+
+from __future__ import annotations
+
+import copy
+import dataclasses
+import json
+import logging
+import math
+import os
+import warnings
+from pathlib import Path
+from typing import Any, Protocol
+
+import numpy as np
+import torch
+from safetensors.torch import save_file
+from tqdm.auto import tqdm
+
+from policies.base import Policy
+from policies.common.io import atomic_write_dir, read_safetensors
+
+__all__ = ["TrainConfig", "TrainDataset", "train"]
+
+logger = logging.getLogger(__name__)
+STATE_DIR = "train_state"
+
+
+class TrainDataset(Protocol):
+    """What the trainer needs from a dataset (``demos.SequenceDataset`` provides it)."""
+
+    stats: dict[str, dict[str, np.ndarray]]
+
+    def __len__(self) -> int: ...
+
+    def get_batch(self, indices: np.ndarray) -> dict[str, np.ndarray]: ...
+
+
+@dataclasses.dataclass
+class TrainConfig:
+    """Trainer settings (defaults follow the Diffusion Policy reference)."""
+
+    steps: int = 10_000
+    """Optimiser steps in total (a resumed run continues up to this many)."""
+    batch_size: int = 256
+    """Windows per step, sampled uniformly with replacement."""
+    lr: float = 1e-4
+    """Peak AdamW learning rate."""
+    betas: tuple[float, float] = (0.95, 0.999)
+    """AdamW betas."""
+    weight_decay: float = 1e-6
+    """AdamW weight decay."""
+    warmup_steps: int = 500
+    """Linear warm-up steps, capped at steps // 10 so short runs are not all warm-up."""
+    ema_power: float = 0.75
+    """EMA decay 1 - (1 + step / ema_inv_gamma) ** -ema_power (DP's EMAModel)."""
+    ema_max: float = 0.9999
+    """Upper clip of the EMA decay."""
+    ema_inv_gamma: float = 1.0
+    """EMA warm-up scale."""
+    checkpoint_every: int | None = 1000
+    """Write ``out/`` every this many steps (and always at the end); None: only at the end."""
+    seed: int = 0
+    """Seeds batch sampling and the torch RNG (noise, time steps) at the start of training."""
+    device: str | None = None
+    """Torch device; None picks "cuda" when available, else "cpu"."""
+    log_every: int = 100
+    """Average the losses over this many steps into one history entry."""
+    progress: bool = True
+    """Show a tqdm bar with the running loss."""
+
+    def __post_init__(self) -> None:
+        self.betas = tuple(float(b) for b in self.betas)  # type: ignore[assignment]
+        if self.steps < 1 or self.batch_size < 1 or self.log_every < 1:
+            raise ValueError("steps, batch_size and log_every must be >= 1")
+        if self.checkpoint_every is not None and self.checkpoint_every < 1:
+            raise ValueError(f"checkpoint_every must be >= 1 or None, got {self.checkpoint_every}")
+
+    def to_dict(self) -> dict[str, Any]:
+        d = dataclasses.asdict(self)
+        d["betas"] = list(self.betas)
+        return d
+
+
+# Fields that may change between an interrupted run and its resumption.
+_RESUMABLE_CHANGES = {"steps", "checkpoint_every", "log_every", "progress", "device"}
+
+
+def lr_factor(step: int, warmup: int, total: int) -> float:
+    """Linear warm-up then cosine decay to 0 (diffusers' ``get_scheduler("cosine")``)."""
+    if step < warmup:
+        return step / max(1, warmup)
+    progress = (step - warmup) / max(1, total - warmup)
+    return max(0.0, 0.5 * (1.0 + math.cos(math.pi * progress)))
+
+
+def ema_decay(update: int, config: TrainConfig) -> float:
+    """DP's EMAModel decay for its ``update``-th update (0-based; 0 for the first two)."""
+    step = update - 1
+    if step <= 0:
+        return 0.0
+    value = 1.0 - (1.0 + step / config.ema_inv_gamma) ** -config.ema_power
+    return max(0.0, min(value, config.ema_max))
+
+
+def train(
+    policy: Policy,
+    dataset: TrainDataset,
+    config: TrainConfig | None = None,
+    out: str | os.PathLike | None = None,
+    resume: bool = False,
+) -> Policy:
+    """Train ``policy`` on ``dataset`` and return its EMA copy in eval mode.
+
+    The returned policy carries ``train_history``: one dict per log point with ``step``, ``lr``,
+    ``loss`` and the policy's loss terms (window means). Seeds ``torch`` globally from
+    ``config.seed`` at the start of a fresh run (seed before ``make_policy`` too, for identical
+    initial weights).
+    """
+    config = config or TrainConfig()
+    _check_dataset(policy, dataset)
+    if resume and out is None:
+        raise ValueError("resume=True needs out= (the directory of the run to continue)")
+    device = torch.device(config.device or ("cuda" if torch.cuda.is_available() else "cpu"))
+    if not bool(policy.normalizer.fitted):
+        policy.normalizer.fit(dataset.stats)
+    elif not _same_stats(policy.normalizer.stats(), dataset.stats):
+        warnings.warn(
+            "the policy's normaliser was fitted on different stats than this dataset's; "
+            "keeping the policy's (build it with stats=dataset.stats to use the dataset's)",
+            stacklevel=2,
+        )
+    policy.to(device).train()
+    ema = copy.deepcopy(policy).eval().requires_grad_(False)
+    params = list(policy.parameters())
+    ema_params = list(ema.parameters())
+    optimizer = torch.optim.AdamW(
+        params, lr=config.lr, betas=config.betas, weight_decay=config.weight_decay
+    )
+    warmup = min(config.warmup_steps, config.steps // 10)
+    rng = np.random.default_rng(config.seed)
+    step, history = 0, []
+    if resume:
+        step, history = _load_state(Path(out), policy, ema, optimizer, rng, config)
+    else:
+        torch.manual_seed(config.seed)
+
+    bar = tqdm(
+        total=config.steps,
+        initial=step,
+        disable=not config.progress,
+        desc=f"train {policy.name}",
+        dynamic_ncols=True,
+    )
+    window: torch.Tensor | None = None
+    window_len, keys = 0, ["loss"]
+    while step < config.steps:
+        idx = rng.integers(0, len(dataset), size=config.batch_size)
+        batch = {
+            k: torch.from_numpy(np.ascontiguousarray(v, dtype=np.float32)).to(device)
+            for k, v in dataset.get_batch(idx).items()
+        }
+        lr = config.lr * lr_factor(step, warmup, config.steps)
+        for group in optimizer.param_groups:
+            group["lr"] = lr
+        loss, info = policy(batch)
+        optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        optimizer.step()
+        with torch.no_grad():  # ema <- decay * ema + (1 - decay) * params
+            decay = ema_decay(step, config)
+            torch._foreach_mul_(ema_params, decay)
+            torch._foreach_add_(ema_params, params, alpha=1.0 - decay)
+        step += 1
+        bar.update(1)
+
+        # Losses stay on the device until a log point: no host sync per step.
+        terms = torch.stack([loss.detach(), *info.values()])
+        window = terms if window is None else window + terms
+        window_len += 1
+        keys = ["loss", *info]
+        checkpoint = out is not None and (
+            step == config.steps
+            or (config.checkpoint_every is not None and step % config.checkpoint_every == 0)
+        )
+        if step % config.log_every == 0 or checkpoint or step == config.steps:
+            means = (window / window_len).tolist()
+            entry = {"step": step, "lr": lr, **dict(zip(keys, means, strict=True))}
+            history.append(entry)
+            bar.set_postfix(loss=f"{entry['loss']:.4f}")
+            logger.info("step %d %s", step, {k: round(v, 5) for k, v in entry.items()})
+            window, window_len = None, 0
+        if checkpoint:
+            _save_state(Path(out), policy, ema, optimizer, rng, config, step, history)
+    bar.close()
+    ema.train_history = history
+    return ema
+
+
+def _check_dataset(policy: Policy, dataset: TrainDataset) -> None:
+    cfg = policy.config
+    if len(dataset) == 0:
+        raise ValueError("the dataset has no training windows")
+    probe = dataset.get_batch(np.array([0]))
+    want = {
+        "obs": (cfg.n_obs_steps, cfg.obs_dim),
+        "action": (cfg.horizon, cfg.action_dim),
+    }
+    names = {"obs": "[n_obs_steps, obs_dim]", "action": "[horizon, action_dim]"}
+    for key, shape in want.items():
+        got = tuple(np.shape(probe[key])[1:])
+        if got != shape:
+            raise ValueError(
+                f"dataset windows have {key} shape {got} but the {policy.name} policy expects "
+                f"{names[key]} = {shape}; build the dataset with the policy's n_obs_steps / "
+                "horizon, or the policy with the dataset's obs_dim / action_dim"
+            )
+
+
+def _same_stats(a: dict, b: dict) -> bool:
+    try:
+        return all(
+            np.allclose(np.asarray(a[k][m], np.float32), np.asarray(b[k][m], np.float32))
+            for k in ("obs", "action")
+            for m in ("min", "max")
+        )
+    except (KeyError, ValueError):
+        return False
+
+
+def _cpu_state(module: torch.nn.Module) -> dict[str, torch.Tensor]:
+    return {k: v.detach().cpu().contiguous() for k, v in module.state_dict().items()}
+
+
+def _save_state(
+    out: Path,
+    policy: Policy,
+    ema: Policy,
+    optimizer: torch.optim.Optimizer,
+    rng: np.random.Generator,
+    config: TrainConfig,
+    step: int,
+    history: list[dict[str, float]],
+) -> None:
+    """Write the EMA checkpoint and the full training state as one atomic directory swap."""
+    opt = optimizer.state_dict()
+    opt_tensors = {
+        f"{i}.{name}": value.detach().cpu().contiguous()
+        for i, entry in opt["state"].items()
+        for name, value in entry.items()
+    }
+    groups = [
+        {k: (list(v) if isinstance(v, tuple) else v) for k, v in g.items()}
+        for g in opt["param_groups"]
+    ]
+    rng_tensors = {"torch_cpu": torch.get_rng_state()}
+    if torch.cuda.is_available() and torch.cuda.is_initialized():
+        rng_tensors["torch_cuda"] = torch.stack(torch.cuda.get_rng_state_all())
+    state = {
+        "step": step,
+        "policy_type": policy.name,
+        "policy_config": policy.config.to_dict(),
+        "train_config": config.to_dict(),
+        "scheduler": {
+            "name": "linear_warmup_cosine",
+            "warmup_steps": min(config.warmup_steps, config.steps // 10),
+            "total_steps": config.steps,
+            "last_step": step,
+        },
+        "optimizer_param_groups": groups,
+        "numpy_rng": rng.bit_generator.state,
+        "history": history,
+    }
+
+    def write(tmp: Path) -> None:
+        ema.write_pretrained(tmp)
+        (tmp / "history.json").write_text(json.dumps(history, indent=1) + "\n")
+        sd = tmp / STATE_DIR
+        sd.mkdir()
+        save_file(_cpu_state(policy), sd / "model.safetensors")
+        save_file(_cpu_state(ema), sd / "ema.safetensors")
+        save_file(opt_tensors, sd / "optimizer.safetensors")
+        save_file(rng_tensors, sd / "rng.safetensors")
+        (sd / "state.json").write_text(json.dumps(state, indent=1) + "\n")
+
+    atomic_write_dir(out, write)
+
+
+def _load_state(
+    out: Path,
+    policy: Policy,
+    ema: Policy,
+    optimizer: torch.optim.Optimizer,
+    rng: np.random.Generator,
+    config: TrainConfig,
+) -> tuple[int, list[dict[str, float]]]:
+    sd = out / STATE_DIR
+    state_path = sd / "state.json"
+    if not state_path.is_file():
+        raise FileNotFoundError(
+            f"cannot resume: {state_path} is missing (no checkpoint of a run in {out}); "
+            "train without resume=True to start fresh"
+        )
+    try:
+        state = json.loads(state_path.read_text())
+    except json.JSONDecodeError as exc:
+        raise ValueError(f"{state_path} is not valid JSON ({exc}); the file is corrupted") from exc
+    if (
+        state.get("policy_type") != policy.name
+        or state.get("policy_config") != policy.config.to_dict()
+    ):
+        raise ValueError(
+            f"{out} holds a {state.get('policy_type')!r} run with config "
+            f"{state.get('policy_config')}; it cannot resume into this {policy.name!r} policy with "
+            f"config {policy.config.to_dict()}"
+        )
+    saved = state["train_config"]
+    now = config.to_dict()
+    changed = sorted(k for k in now if k not in _RESUMABLE_CHANGES and saved.get(k) != now[k])
+    if changed:
+        raise ValueError(
+            f"cannot resume {out}: TrainConfig field(s) {changed} differ from the saved run "
+            f"({ {k: saved.get(k) for k in changed} } vs { {k: now[k] for k in changed} })"
+        )
+    if saved.get("steps") != config.steps:
+        warnings.warn(
+            f"resuming with steps={config.steps} instead of {saved.get('steps')}: the cosine "
+            "schedule is stretched, so the result differs from an uninterrupted run",
+            stacklevel=3,
+        )
+    policy.load_state_dict(read_safetensors(sd / "model.safetensors", "training weights"))
+    ema.load_state_dict(read_safetensors(sd / "ema.safetensors", "EMA weights"))
+    opt_tensors = read_safetensors(sd / "optimizer.safetensors", "optimizer state")
+    opt_state: dict[int, dict[str, torch.Tensor]] = {}
+    for key, value in opt_tensors.items():
+        index, name = key.split(".", 1)
+        opt_state.setdefault(int(index), {})[name] = value
+    groups = state["optimizer_param_groups"]
+    for group in groups:
+        group["betas"] = tuple(group["betas"])
+    optimizer.load_state_dict({"state": opt_state, "param_groups": groups})
+    rng_state = read_safetensors(sd / "rng.safetensors", "RNG state")
+    torch.set_rng_state(rng_state["torch_cpu"])
+    if "torch_cuda" in rng_state and torch.cuda.is_available():
+        torch.cuda.set_rng_state_all(list(rng_state["torch_cuda"]))
+    rng.bit_generator.state = state["numpy_rng"]
+    return int(state["step"]), list(state["history"])

@@ -1,0 +1,78 @@
+"""End-to-end: `vfp compare`, `vfp quickstart`, `vfp ablate`, `vfp diagnose` with tiny budgets."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+
+from evaluation.cli import main
+
+FIELDS = (
+    "success_rate", "success_ci", "reward_mean", "entropy", "mode_counts", "episode_length_mean",
+    "latency_ms_median", "latency_ms_p95", "nfe", "active_parameters", "n_episodes", "seed",
+)  # fmt: skip
+
+
+@pytest.mark.slow
+def test_vfp_compare_end_to_end(tmp_path, capsys):
+    import policies
+
+    out = tmp_path / "cmp"
+    rc = main([
+        "compare", "--env", "vfp/Avoiding-v0", "--policies", "dp,fp,vfp", "--train-steps", "20",
+        "--episodes", "4", "--out", str(out), "--dataset", "test/avoiding/compare-v0", "--video",
+    ])  # fmt: skip
+    assert rc == 0
+    printed = capsys.readouterr().out
+    assert "| policy | NFE | success" in printed and "| VFP |" in printed
+    record = json.loads((out / "results.json").read_text())
+    assert record["env_id"] == "vfp/Avoiding-v0"
+    assert set(record["policies"]) == {"dp", "fp", "vfp"}
+    for result in record["policies"].values():
+        assert all(key in result for key in FIELDS)
+        assert result["n_episodes"] == 4
+    assert record["policies"]["dp"]["nfe"] == 10 and record["policies"]["vfp"]["nfe"] == 1
+    for name in ("dp", "fp", "vfp"):
+        policy = policies.load_policy(out / "checkpoints" / name)
+        assert policy.name == name
+        assert any((out / f"video_{name}{ext}").exists() for ext in (".mp4", ".gif"))
+    assert (out / "trajectories.png").stat().st_size > 10_000
+    assert (out / "modes.png").exists()
+
+    # the trained VFP can be diagnosed on its dataset
+    rc = main([
+        "diagnose", str(out / "checkpoints" / "vfp"), "--dataset", "test/avoiding/compare-v0",
+        "--windows", "128",
+    ])  # fmt: skip
+    assert rc == 0
+    report = json.loads((out / "checkpoints" / "vfp" / "diagnose.json").read_text())
+    assert {"chunk_error_prior_decode", "chunk_error_posterior_decode", "gate", "latent"} <= set(
+        report
+    )
+    assert "per_decision_point" in report["alignment"]
+
+
+@pytest.mark.slow
+def test_vfp_quickstart_end_to_end(tmp_path, capsys):
+    out = tmp_path / "qs"
+    assert main(["quickstart", "--out", str(out), "--train-steps", "10", "--episodes", "2"]) == 0
+    record = json.loads((out / "results.json").read_text())
+    assert set(record["policies"]) == {"dp", "fp", "vfp"}
+    assert (out / "demos.png").exists() and (out / "trajectories.png").exists()
+    assert "trajectories" in capsys.readouterr().out
+
+
+@pytest.mark.slow
+def test_vfp_ablate_end_to_end(tmp_path):
+    out = tmp_path / "abl"
+    assert main(["ablate", "--out", str(out), "--train-steps", "5", "--episodes", "2"]) == 0
+    record = json.loads((out / "ablation.json").read_text())
+    labels = set(record["variants"])
+    assert {"VFP", "w/o OT", "w/o MoE", "K=1", "K=2", "K=8"} <= labels
+    assert (out / "ablation.png").exists()
+
+
+def test_compare_bad_input():
+    assert main(["compare", "--policies", "dp,nope", "--train-steps", "1"]) == 2
+    assert main(["compare", "--env", "vfp/Nope-v0", "--checkpoints", "dp=/nonexistent"]) == 2
