@@ -55,7 +55,7 @@ def ablate(
         slug = label.lower().replace("/", "").replace(" ", "-").replace("=", "")
         ckpt = out / "checkpoints" / slug
         _, dataset = train_policy(
-            "vfp", dataset_id, ckpt, steps, seed=seed, batch_size=proto.batch_size,
+            "vfp", dataset_id, ckpt, steps, seed=seed, batch_size=proto.batch_size, lr=proto.lr,
             overrides=overrides, progress=progress, dataset=dataset,
         )  # fmt: skip
         results[label] = evaluate(

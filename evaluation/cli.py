@@ -62,6 +62,7 @@ def cmd_train(args: argparse.Namespace) -> int:
         seed=args.seed,
         preset=args.preset,
         batch_size=args.batch_size,
+        lr=args.lr,
         resume=args.resume,
         device=args.device,
         overrides=_overrides(args.set),
@@ -176,6 +177,7 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--preset", default="d3il", help="d3il | paper")
     t.add_argument("--steps", type=int, default=6000)
     t.add_argument("--batch-size", type=int, default=256)
+    t.add_argument("--lr", type=float, default=1e-4, help="peak AdamW learning rate")
     t.add_argument("--seed", type=int, default=0)
     t.add_argument("--out", type=Path, required=True, help="checkpoint directory")
     t.add_argument("--resume", action="store_true", help="continue from --out's train state")

@@ -25,6 +25,9 @@ class Protocol:
     train_seeds: int
     n_eval_episodes: int
     batch_size: int = 256
+    #: Peak learning rate. 1e-3, not the DP reference's 1e-4 (tuned for a 256-channel UNet):
+    #: with the d3il residual MLP, DP at 6000 steps reached 0.38 success at 1e-3 vs 0.13 at 1e-4.
+    lr: float = 1e-3
     demo_seed: int = 0
     eval_seed: int = 10_000
     #: Per-policy training-step overrides (a method whose step costs more gets fewer steps).
@@ -67,6 +70,7 @@ def train_policy(
     seed: int = 0,
     preset: str = "d3il",
     batch_size: int = 256,
+    lr: float = 1e-4,
     resume: bool = False,
     device: str | None = None,
     overrides: dict[str, Any] | None = None,
@@ -94,7 +98,7 @@ def train_policy(
         preset=preset, **(overrides or {}),
     )  # fmt: skip
     train_cfg = policies.TrainConfig(
-        steps=steps, batch_size=batch_size, seed=seed, device=device, progress=progress
+        steps=steps, batch_size=batch_size, lr=lr, seed=seed, device=device, progress=progress
     )
     return policies.train(policy, dataset, train_cfg, out=out, resume=resume), dataset
 
@@ -231,7 +235,7 @@ def compare(
                 ckpt = out / "checkpoints" / f"{name}{suffix}"
                 _, dataset = train_policy(
                     name, dataset_id, ckpt, proto.steps_for(name), seed=k, preset=preset,
-                    batch_size=proto.batch_size, device=device,
+                    batch_size=proto.batch_size, lr=proto.lr, device=device,
                     overrides=(overrides or {}).get(name), progress=progress, dataset=dataset,
                 )  # fmt: skip
                 trained.append(str(ckpt))

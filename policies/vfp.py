@@ -30,7 +30,8 @@ cost (paper eq. "OT") between one-step chunks generated from PRIOR samples ``z ~
 (the inference path, argmax expert with a straight-through gate so gradients reach the gate and
 prior) and the expert chunks of a random sub-batch, with ground cost
 ``mean||a - a'||^2 + ot_state_weight * mean||s - s'||^2`` in normalised units, solved by POT's
-log-domain Sinkhorn with a capped iteration count (differentiable through the iterations).
+log-domain Sinkhorn with a capped iteration count; the loss is ``<plan, cost>`` with the plan
+held fixed (its gradient is the gradient of the OT cost, by the envelope theorem).
 """
 
 from __future__ import annotations
@@ -84,8 +85,10 @@ class VFPConfig(PolicyConfig):
     """Weight of the KL term (see the module docstring for its exact form per prior)."""
     gate_temperature: float = 1.0
     """Softmax temperature of the gate g(z); lower is sharper (argmax is unaffected)."""
-    gate_straight_through: bool = False
-    """Train with the hard argmax gate in the forward pass (soft gradients), as at inference."""
+    gate_straight_through: bool = True
+    """Train with the hard argmax gate in the forward pass (soft gradients), as at inference.
+    Measured on the bimodal toy (500 steps): with the soft gate every expert learned the mode
+    average (43% of samples between the modes with OT, 99% without); with this, 0%."""
     balance_weight: float = 0.1
     """Weight of the load-balancing term KL(mean gate usage || uniform)."""
     use_ot: bool = True
@@ -259,7 +262,10 @@ class VariationalFlowPolicy(Policy):
         logits = self.prior_net(s)
         if differentiable:
             return F.gumbel_softmax(logits, tau=self.config.code_temperature, hard=True)
-        return torch.multinomial(logits.softmax(-1), 1, generator=generator).squeeze(1)
+        # Gumbel-max: an exact categorical draw in three elementwise ops (cheaper than
+        # multinomial at batch 1, where VFP's latency is overhead-bound).
+        u = torch.rand(logits.shape, generator=generator, device=logits.device)
+        return (logits - (-u.clamp_min(1e-20).log()).log()).argmax(-1)
 
     def _velocity_at_zero(self, a0: Tensor, s: Tensor, z: Tensor) -> tuple[Tensor, Tensor]:
         """``v_{i*}(a_0, 0, s)`` of the argmax-gate expert, and ``i*``."""
@@ -355,10 +361,15 @@ class VariationalFlowPolicy(Policy):
         # on subnormal numbers, which made CPU steps up to 40x slower (measured); 64x64 is cheap.
         cost = cost.double()
         w = torch.full((n,), 1.0 / n, device=a1.device, dtype=cost.dtype)
-        value = ot.sinkhorn2(
-            w, w, cost, cfg.ot_reg, method="sinkhorn_log", numItermax=cfg.ot_iters, warn=False
-        )
-        return value.to(a1.dtype)
+        # The plan is solved without autograd and the loss is <plan, cost>: by the envelope
+        # theorem its gradient w.r.t. the cost is the (converged) plan itself, so backpropagating
+        # through the Sinkhorn iterations is unnecessary (it doubled VFP's step time).
+        with torch.no_grad():
+            plan = ot.sinkhorn(
+                w, w, cost.detach(), cfg.ot_reg, method="sinkhorn_log",
+                numItermax=cfg.ot_iters, warn=False,
+            )  # fmt: skip
+        return (plan * cost).sum().to(a1.dtype)
 
     # ---- inference ------------------------------------------------------------------------
 

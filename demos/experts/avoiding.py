@@ -15,8 +15,10 @@ GAP_X = (
     (0.275, 0.425, 0.575, 0.725),  # row 3
 )
 #: Half-length of the straight vertical passage through each row, metres: the rod crosses a
-#: row moving straight up, so lateral moves (the decisions) happen between rows, in free space.
-PASSAGE_HALF = 0.03
+#: row moving straight up; between rows it moves on a straight diagonal to the next gap.
+PASSAGE_HALF = 0.05
+#: Corners of the polyline are rounded with a quadratic Bezier over this length on each side.
+CORNER_CUT = 0.03
 #: The path ends this far above the finish line, so the last chunk still points forward.
 OVERSHOOT = 0.05
 #: Per-episode uniform jitter of each passage x, metres (demos differ, clearance stays > 0.025).
@@ -27,16 +29,27 @@ SPEED_RANGE = (0.0075, 0.0095)
 RAMP_STEPS = 5
 
 
-def _smootherstep(u: np.ndarray) -> np.ndarray:
-    # Zero first and second derivatives at both ends: no jerk where segments meet.
-    return u * u * u * (u * (6.0 * u - 15.0) + 10.0)
+def rounded_polyline(points: np.ndarray, cut: float, samples: int = 24) -> np.ndarray:
+    """Dense points along a polyline whose interior corners are replaced by quadratic Beziers
+    that start ``cut`` metres (at most half a segment) before the corner and end as far after."""
+    out = [points[0]]
+    u = np.linspace(0.0, 1.0, samples)[:, None]
+    for a, b, c in zip(points[:-2], points[1:-1], points[2:], strict=True):
+        la, lc = np.linalg.norm(b - a), np.linalg.norm(c - b)
+        d = min(cut, la / 2, lc / 2)
+        p0, p2 = b + (a - b) / la * d, b + (c - b) / lc * d
+        out.extend((1 - u) ** 2 * p0 + 2 * u * (1 - u) * b + u * u * p2)
+    out.append(points[-1])
+    return np.asarray(out)
 
 
 class AvoidingExpert(ScriptedExpert):
     """Drives the desired position along a smooth path through the gaps of its mode.
 
-    The path is x(y): straight up through each row's gap (±``PASSAGE_HALF``), and between rows
-    a smootherstep lateral move to the next gap. The desired position advances along the path's
+    The path is a polyline with rounded corners: straight up through each row's gap
+    (±``PASSAGE_HALF``), and from the start and between rows a straight diagonal to the next
+    gap. A diagonal commits to its gap from its first step, so soon after each decision the
+    position tells which way the demo went. The desired position advances along the path's
     arc length at a constant per-episode speed, so the rod tracks it with a few mm of lag.
     Noise per episode: the passage x of each row (±``GAP_JITTER``) and the speed.
     """
@@ -56,12 +69,7 @@ class AvoidingExpert(ScriptedExpert):
         for x, y in zip(xs, ROW_Y, strict=True):
             knots += [(x, y - PASSAGE_HALF), (x, y + PASSAGE_HALF)]
         knots.append((xs[-1], FINISH_Y + OVERSHOOT))
-        u = np.linspace(0.0, 1.0, 64)
-        pieces = [
-            np.stack([xa + (xb - xa) * _smootherstep(u), ya + (yb - ya) * u], axis=1)[:-1]
-            for (xa, ya), (xb, yb) in zip(knots[:-1], knots[1:], strict=True)
-        ]
-        self.path = np.concatenate(pieces + [np.asarray(knots[-1:])])
+        self.path = rounded_polyline(np.asarray(knots, dtype=np.float64), CORNER_CUT)
         seg = np.linalg.norm(np.diff(self.path, axis=0), axis=1)
         self.arc = np.concatenate([[0.0], np.cumsum(seg)])
         self.speed = float(rng.uniform(*SPEED_RANGE))

@@ -177,8 +177,10 @@ class ExpertBackbone(nn.Module):
         """Each sample through its own expert; one dense pass per expert actually chosen."""
         if self.num_experts == 1:
             return self(x, t, cond)
+        if len(expert_index) == 1:  # batch 1: no unique() call
+            return self(x, t, cond, expert=int(expert_index[0]))
         chosen = torch.unique(expert_index)
-        if chosen.numel() == 1:  # always the case at batch 1
+        if chosen.numel() == 1:
             return self(x, t, cond, expert=int(chosen))
         out = torch.empty_like(x)
         for k in chosen.tolist():

@@ -1,0 +1,312 @@
+"""The policy zoo: one interface, one trainer, one checkpoint format for DP, FP, FM and VFP."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+import torch
+
+import policies
+from policies.common.nets import ConditionalUnet1D, FiLMResidualMLP
+
+NAMES = policies.POLICY_NAMES
+TINY = dict(n_obs_steps=2, horizon=8, n_action_steps=4, mlp_width=32, mlp_depth=1)
+TINY_VFP = dict(encoder_width=32, prior_width=32, ot_subsample=16, num_codes=4)
+
+
+class ToyDataset:
+    """Bimodal toy: for every state s in [-1, 1] the action chunk is +c or -c, equally likely."""
+
+    def __init__(self, n: int = 2048, horizon: int = 8, n_obs: int = 2, c: float = 0.8, seed=0):
+        rng = np.random.default_rng(seed)
+        s = rng.uniform(-1, 1, (n, 1, 1)).astype(np.float32)
+        self.obs = np.repeat(s, n_obs, axis=1)
+        self.sign = np.where(rng.random(n) < 0.5, 1.0, -1.0).astype(np.float32)
+        self.action = (self.sign[:, None, None] * c * np.ones((n, horizon, 1))).astype(np.float32)
+        self.stats = {
+            "obs": {"min": np.array([-1.0], np.float32), "max": np.array([1.0], np.float32)},
+            "action": {"min": np.array([-1.0], np.float32), "max": np.array([1.0], np.float32)},
+        }
+
+    def __len__(self) -> int:
+        return len(self.obs)
+
+    def get_batch(self, indices):
+        return {"obs": self.obs[indices], "action": self.action[indices]}
+
+
+class FailingAfter(ToyDataset):
+    """A dataset whose reads fail after ``n`` batches: a crash in the middle of training."""
+
+    def __init__(self, n: int) -> None:
+        super().__init__()
+        self.left = n
+
+    def get_batch(self, indices):
+        if self.left == 0:
+            raise RuntimeError("simulated crash")
+        self.left -= 1
+        return super().get_batch(indices)
+
+
+def tiny(name: str, seed: int = 0, **kw) -> policies.Policy:
+    torch.manual_seed(seed)
+    extra = TINY_VFP if name == "vfp" else {}
+    return policies.make_policy(
+        name, obs_dim=1, action_dim=1, stats=ToyDataset().stats, preset=None,
+        **{**TINY, **extra, **kw},
+    )  # fmt: skip
+
+
+def quick(steps: int, **kw) -> policies.TrainConfig:
+    return policies.TrainConfig(
+        steps=steps, batch_size=32, lr=1e-3, warmup_steps=0, progress=False, **kw
+    )
+
+
+def state(policy: torch.nn.Module) -> dict[str, torch.Tensor]:
+    return {k: v.clone() for k, v in policy.state_dict().items()}
+
+
+@pytest.mark.parametrize("name", NAMES)
+def test_one_training_step_and_interface(name):
+    policy = tiny(name)
+    ds = ToyDataset()
+    batch = {k: torch.from_numpy(v) for k, v in ds.get_batch(np.arange(16)).items()}
+    loss, info = policy.compute_loss(batch)
+    assert torch.isfinite(loss) and loss.requires_grad
+    assert isinstance(info["loss"], float)
+    loss.backward()
+    assert any(p.grad is not None and p.grad.abs().sum() > 0 for p in policy.parameters())
+    actions = policy.eval().predict_action_chunk(batch["obs"][:3])
+    assert actions.shape == (3, TINY["n_action_steps"], 1)
+    assert 0 < policy.active_parameters() <= sum(p.numel() for p in policy.parameters())
+    policy.reset()
+
+
+@pytest.mark.parametrize("name", NAMES)
+def test_save_load_round_trip_gives_identical_actions(name, tmp_path):
+    policy = policies.train(tiny(name), ToyDataset(), quick(3))
+    path = policy.save_pretrained(tmp_path / name)
+    assert sorted(p.name for p in path.iterdir()) == ["config.json", "model.safetensors"]
+    loaded = policies.load_policy(path)
+    assert type(loaded) is type(policy) and loaded.config == policy.config
+    obs = torch.linspace(-1, 1, 5).reshape(5, 1, 1).repeat(1, 2, 1)
+    a = policy.predict_action_chunk(obs, generator=torch.Generator().manual_seed(7))
+    b = loaded.predict_action_chunk(obs, generator=torch.Generator().manual_seed(7))
+    assert torch.equal(a, b)
+    # the normaliser travels with the weights
+    assert np.allclose(loaded.normalizer.stats()["action"]["max"], 1.0)
+
+
+@pytest.mark.parametrize("name", NAMES)
+def test_resume_equals_uninterrupted_run(name, tmp_path):
+    full = policies.train(tiny(name), ToyDataset(), quick(6), out=tmp_path / "full")
+    with pytest.raises(RuntimeError, match="simulated crash"):
+        crashing = FailingAfter(4)
+        policies.train(tiny(name), crashing, quick(6, checkpoint_every=3), out=tmp_path / "r")
+    # the checkpoint of step 3 survived the crash and is loadable
+    assert json.loads((tmp_path / "r" / "train_state" / "state.json").read_text())["step"] == 3
+    resumed = policies.train(
+        tiny(name), ToyDataset(), quick(6, checkpoint_every=3), out=tmp_path / "r", resume=True
+    )
+    for key, value in full.state_dict().items():
+        assert torch.equal(value, resumed.state_dict()[key]), key
+    assert [h["step"] for h in resumed.train_history] == [3, 6]
+
+
+@pytest.mark.parametrize("name", NAMES)
+def test_same_seed_same_weights_on_cpu(name):
+    a = policies.train(tiny(name), ToyDataset(), quick(4, seed=5))
+    b = policies.train(tiny(name), ToyDataset(), quick(4, seed=5))
+    c = policies.train(tiny(name), ToyDataset(), quick(4, seed=6))
+    sa, sb, sc = state(a), state(b), state(c)
+    assert all(torch.equal(sa[k], sb[k]) for k in sa)
+    assert not all(torch.equal(sa[k], sc[k]) for k in sa)
+
+
+def test_nfe_per_policy():
+    assert tiny("dp").nfe == 10
+    assert tiny("dp", num_inference_steps=4).nfe == 4
+    assert tiny("fp").nfe == 1
+    assert tiny("fm").nfe == 1 and tiny("fm", num_inference_steps=3).nfe == 3
+    vfp = tiny("vfp")
+    assert vfp.nfe == 1 and vfp.prior_nfe == 1
+    assert tiny("vfp", prior="diffusion", prior_steps=3).prior_nfe == 3
+
+
+@pytest.mark.parametrize("backbone", ["mlp", "unet"])
+def test_stacked_experts_equal_separate_networks(backbone):
+    torch.manual_seed(0)
+    if backbone == "mlp":
+        net = FiLMResidualMLP(8, 2, cond_dim=6, width=16, depth=2, num_experts=3)
+    else:
+        net = ConditionalUnet1D(8, 2, cond_dim=6, down_dims=(8, 16), n_groups=4, num_experts=3)
+    x, t, c = torch.randn(5, 8, 2), torch.rand(5) * 100, torch.randn(5, 6)
+    every = net(x, t, c)
+    assert every.shape == (3, 5, 8, 2)
+    for k in range(3):
+        torch.testing.assert_close(every[k], net(x, t, c, expert=k), rtol=1e-5, atol=1e-5)
+    route = torch.tensor([2, 0, 2, 1, 0])
+    routed = net.forward_routed(x, t, c, route)
+    torch.testing.assert_close(routed, every[route, torch.arange(5)], rtol=1e-5, atol=1e-5)
+    # one expert's share: shared encoders + 1/3 of the stacked weights
+    assert net.active_parameters() < sum(p.numel() for p in net.parameters())
+
+
+@pytest.mark.parametrize("name", NAMES)
+def test_unet_backbone_trains_for_every_method(name):
+    policy = tiny(name, backbone="unet", unet_down_dims=(8, 16), unet_n_groups=4)
+    trained = policies.train(policy, ToyDataset(), quick(2))
+    obs = torch.zeros(2, 2, 1)
+    assert torch.isfinite(trained.predict_action_chunk(obs)).all()
+
+
+def test_d3il_preset_sizes():
+    sizes = {}
+    for name in NAMES:
+        p = policies.make_policy(name, obs_dim=4, action_dim=2)
+        sizes[name] = (sum(x.numel() for x in p.parameters()), p.active_parameters())
+    for name in ("dp", "fp", "fm"):
+        assert 0.5e6 < sizes[name][0] < 0.8e6  # "about 0.6 M parameters"
+    assert sizes["vfp"][1] <= sizes["fp"][1]  # one expert + prior + gate <= the FP network
+    paper = policies.make_policy("dp", obs_dim=4, action_dim=2, preset="paper")
+    assert paper.config.backbone == "unet" and paper.config.unet_down_dims == (256, 512, 1024)
+
+
+def test_bimodal_toy_dp_and_vfp_commit_fm_averages():
+    """The paper's averaging effect on a toy: one-step FM lands between the modes; DP and VFP
+    sample both modes; VFP's argmax experts specialise on the modes."""
+    ds = ToyDataset()
+    obs = torch.from_numpy(np.linspace(-1, 1, 400, dtype=np.float32)).reshape(-1, 1, 1)
+    obs = obs.repeat(1, 2, 1)
+    kw = dict(mlp_width=64, mlp_depth=2)
+    fractions, experts, spread = {}, {}, {}
+    for name in ("dp", "fm", "vfp"):
+        extra = dict(encoder_width=64, prior_width=64) if name == "vfp" else {}
+        policy = policies.train(tiny(name, **kw, **extra), ds, quick(500, seed=1))
+        gen = torch.Generator().manual_seed(0)
+        actions, info = policy.predict_action_chunk(obs, generator=gen, return_info=True)
+        mean = actions.mean(dim=(1, 2))
+        fractions[name] = [float((mean > 0.4).float().mean()), float((mean < -0.4).float().mean())]
+        spread[name] = float(mean.abs().mean())
+        if name == "vfp":
+            experts = {"+": info["expert"][mean > 0.4], "-": info["expert"][mean < -0.4]}
+    for name in ("dp", "vfp"):
+        pos, neg = fractions[name]
+        assert pos >= 0.3 and neg >= 0.3 and pos + neg >= 0.8, (name, fractions)
+    # one Euler step of FM lands near the mean of the modes (0), far from both (|a| = 0.8)
+    assert spread["fm"] < 0.35 and sum(fractions["fm"]) <= 0.5, (spread, fractions)
+    assert min(spread["dp"], spread["vfp"]) > 0.6, spread
+    # the experts specialise: the most used expert per mode differs
+    top = {k: int(torch.mode(v).values) for k, v in experts.items()}
+    assert top["+"] != top["-"], experts
+
+
+# ---- bad input ------------------------------------------------------------------------------
+
+
+def test_unknown_names_and_fields_are_named():
+    with pytest.raises(ValueError, match="unknown policy 'nope'.*dp, fp, fm, vfp"):
+        policies.make_policy("nope", obs_dim=4, action_dim=2)
+    with pytest.raises(ValueError, match="unknown preset 'big'"):
+        policies.make_policy("dp", obs_dim=4, action_dim=2, preset="big")
+    with pytest.raises(policies.ConfigError, match=r"\['num_experts'\].*'dp'"):
+        policies.make_policy("dp", obs_dim=4, action_dim=2, num_experts=3)
+    with pytest.raises(policies.ConfigError, match="prior='gauss'"):
+        policies.make_policy("vfp", obs_dim=4, action_dim=2, prior="gauss")
+    with pytest.raises(policies.ConfigError, match="exceeds horizon"):
+        policies.make_policy("fp", obs_dim=4, action_dim=2, horizon=4, n_action_steps=8)
+
+
+def test_wrong_observation_shape_is_named():
+    policy = tiny("fp")
+    with pytest.raises(ValueError, match=r"expected \[B, n_obs_steps, obs_dim\] = \[B, 2, 1\]"):
+        policy.predict_action_chunk(torch.zeros(3, 1))
+    with pytest.raises(ValueError, match="NaN"):
+        policy.predict_action_chunk(torch.full((1, 2, 1), float("nan")))
+
+
+def test_dataset_dims_must_fit_the_config():
+    policy = policies.make_policy("dp", obs_dim=4, action_dim=2, stats=None)
+    with pytest.raises(ValueError, match=r"obs shape \(2, 1\).*\(2, 4\)"):
+        policies.train(policy, ToyDataset(), quick(1))
+
+
+def test_bad_checkpoints_give_clear_errors(tmp_path):
+    path = tiny("vfp").save_pretrained(tmp_path / "ckpt")
+    with pytest.raises(FileNotFoundError, match="does not exist"):
+        policies.load_policy(tmp_path / "missing")
+    # config that does not match the weights
+    cfg = json.loads((path / "config.json").read_text())
+    bad = tmp_path / "mismatch"
+    bad.mkdir()
+    (bad / "model.safetensors").write_bytes((path / "model.safetensors").read_bytes())
+    (bad / "config.json").write_text(json.dumps({**cfg, "mlp_width": 48}))
+    with pytest.raises(ValueError, match="does not match.*shape mismatches"):
+        policies.load_policy(bad)
+    # unknown type and corrupted files
+    (bad / "config.json").write_text(json.dumps({**cfg, "type": "pickle"}))
+    with pytest.raises(ValueError, match="type='pickle'"):
+        policies.load_policy(bad)
+    (bad / "config.json").write_text("{not json")
+    with pytest.raises(ValueError, match="not valid JSON"):
+        policies.load_policy(bad)
+    (bad / "config.json").write_text(json.dumps(cfg))
+    (bad / "model.safetensors").write_bytes(b"\x00" * 100)
+    with pytest.raises(ValueError, match="not a readable safetensors file"):
+        policies.load_policy(bad)
+    (bad / "model.safetensors").unlink()
+    with pytest.raises(FileNotFoundError, match="model.safetensors is missing"):
+        policies.load_policy(bad)
+
+
+def test_interrupted_save_keeps_previous_checkpoint(tmp_path, monkeypatch):
+    first = tiny("fp", seed=1)
+    path = first.save_pretrained(tmp_path / "ckpt")
+    obs = torch.zeros(1, 2, 1)
+    before = first.predict_action_chunk(obs, generator=torch.Generator().manual_seed(0))
+
+    second = tiny("fp", seed=2)
+
+    def crash(directory):
+        (directory / "config.json").write_text("{}")
+        raise KeyboardInterrupt  # Ctrl-C in the middle of writing
+
+    monkeypatch.setattr(second, "write_pretrained", crash)
+    with pytest.raises(KeyboardInterrupt):
+        second.save_pretrained(path)
+    again = policies.load_policy(path)
+    after = again.predict_action_chunk(obs, generator=torch.Generator().manual_seed(0))
+    assert torch.equal(before, after)
+    assert not [p for p in tmp_path.iterdir() if p.name.startswith(".ckpt.tmp")]
+
+
+# ---- controller -----------------------------------------------------------------------------
+
+
+def test_controller_replans_every_n_action_steps_per_env():
+    policy = tiny("fm").eval()
+    calls = []
+    original = policy.predict_action_chunk
+
+    def counting(obs, **kw):
+        calls.append(len(obs))
+        return original(obs, **kw)
+
+    policy.predict_action_chunk = counting
+    ctrl = policies.ActionChunkController(policy, num_envs=3, seed=0)
+    for _ in range(4):  # n_action_steps = 4: one plan for all three envs
+        assert ctrl.act(np.zeros((3, 1), np.float32)).shape == (3, 1)
+    assert calls == [3]
+    ctrl.reset(np.array([False, True, False]))  # env 1 starts a new episode
+    ctrl.act(np.ones((3, 1), np.float32))
+    assert calls == [3, 3]  # envs 0 and 2 finished their queue, env 1 was reset: all replan
+    ctrl.act(np.ones((3, 1), np.float32))
+    ctrl.reset(np.array([True, False, False]))
+    ctrl.act(np.ones((3, 1), np.float32))
+    assert calls == [3, 3, 1]  # only the reset env replans
+    with pytest.raises(ValueError, match=r"expected \[num_envs, obs_dim\] = \[3, 1\]"):
+        ctrl.act(np.zeros((2, 1)))
