@@ -39,8 +39,10 @@ class Protocol:
 
 PROTOCOLS = {
     # <= 15 min on 2 CPU cores, demos included (vfp quickstart).
-    "quickstart": Protocol("quickstart", n_demos=200, train_steps=6000, train_seeds=1,
-                           n_eval_episodes=100),
+    # Equal CPU time per policy (~4 min each on 2 cores): a step of FP (two velocity passes)
+    # or VFP (all K experts + OT) costs ~1.7-2x a DP step (17 / 29 / 34 ms at batch 256).
+    "quickstart": Protocol("quickstart", n_demos=200, train_steps=12000, train_seeds=1,
+                           n_eval_episodes=100, policy_steps={"fp": 8000, "vfp": 7000}),
     # D3IL-like: more data, 3 training seeds, 480 evaluation rollouts; <= 60 min on 2 cores.
     "paper": Protocol("paper", n_demos=480, train_steps=12000, train_seeds=3,
                       n_eval_episodes=480),

@@ -203,6 +203,9 @@ def evaluate(
     """
     if n_episodes <= 0:
         raise ValueError(f"n_episodes must be positive, got {n_episodes}")
+    import torch
+
+    torch.set_flush_denormal(True)  # denormals slow CPU inference many-fold; no effect on GPU
     if env_id not in gym.registry:
         raise ValueError(
             f"unknown env id {env_id!r}; registered vfp ids: {sorted(vfp_envs.ENV_IDS)} "

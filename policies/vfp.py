@@ -89,6 +89,16 @@ class VFPConfig(PolicyConfig):
     """Train with the hard argmax gate in the forward pass (soft gradients), as at inference.
     Measured on the bimodal toy (500 steps): with the soft gate every expert learned the mode
     average (43% of samples between the modes with OT, 99% without); with this, 0%."""
+    assignment: str = "gate"
+    """How training chunks reach experts. ``"gate"``: through the gate of a posterior code
+    sample (straight-through). ``"best"`` (categorical prior, MoE): hard-EM responsibilities -
+    the expert with the lowest velocity error on the chunk takes it (relaxed winner-take-all,
+    ``wta_epsilon`` of the weight spread over the others), the posterior ``q(k | a, s)`` learns to
+    predict that expert by cross-entropy, and the prior ``p(k | s)`` learns ``q`` by
+    ``KL(q || p)``; codes are then the experts (``num_codes`` is ignored)."""
+    wta_epsilon: float = 0.05
+    """``assignment="best"``: share of the flow loss spread evenly over the non-winning experts
+    (keeps every expert trained, against dead experts)."""
     balance_weight: float = 0.1
     """Weight of the load-balancing term KL(mean gate usage || uniform)."""
     use_ot: bool = True
@@ -112,6 +122,15 @@ class VFPConfig(PolicyConfig):
         super().__post_init__()
         if self.prior not in PRIORS:
             raise ConfigError(f"prior={self.prior!r}; expected one of {PRIORS}")
+        if self.assignment not in ("gate", "best"):
+            raise ConfigError(f"assignment={self.assignment!r}; expected 'gate' or 'best'")
+        if self.assignment == "best" and (
+            self.prior != "categorical" or not self.use_moe or self.condition_experts_on_z
+        ):
+            raise ConfigError(
+                "assignment='best' needs prior='categorical', use_moe=True and "
+                "condition_experts_on_z=False (each code is one expert)"
+            )
         for name in ("num_experts", "num_codes", "latent_dim", "prior_steps", "ot_subsample"):
             if getattr(self, name) < 1:
                 raise ConfigError(f"{name} must be >= 1, got {getattr(self, name)}")
@@ -191,6 +210,8 @@ class VariationalFlowPolicy(Policy):
         cfg = config
         self.categorical = cfg.prior == "categorical"
         self.num_experts = cfg.num_experts if cfg.use_moe else 1
+        self.best_assignment = cfg.assignment == "best"
+        self.num_codes = cfg.num_experts if self.best_assignment else cfg.num_codes
         # Networks that see z (dense decoder, or experts when asked) get it through the condition.
         self.z_in_cond = (not cfg.use_moe) or cfg.condition_experts_on_z
         decoder_cond = self.cond_dim + (cfg.latent_dim if self.z_in_cond else 0)
@@ -198,14 +219,14 @@ class VariationalFlowPolicy(Policy):
         self.decoder = build_backbone(decoder_cfg, decoder_cond, num_experts=self.num_experts)
 
         chunk = cfg.horizon * cfg.action_dim
-        q_out = cfg.num_codes if self.categorical else 2 * cfg.latent_dim
+        q_out = self.num_codes if self.categorical else 2 * cfg.latent_dim
         self.encoder = mlp(chunk + self.cond_dim, cfg.encoder_width, q_out)  # q_phi(z | a, s)
         if self.categorical:
-            self.prior_net = mlp(self.cond_dim, cfg.prior_width, cfg.num_codes)  # p_psi(k | s)
+            self.prior_net = mlp(self.cond_dim, cfg.prior_width, self.num_codes)  # p_psi(k | s)
             # Code k's gate logits are column k: the gate of a one-hot code is one lookup.
-            self.code_gate = nn.Linear(cfg.num_codes, self.num_experts, bias=False)
+            self.code_gate = nn.Linear(self.num_codes, self.num_experts, bias=False)
             self.code_embed = (
-                nn.Linear(cfg.num_codes, cfg.latent_dim, bias=False) if self.z_in_cond else None
+                nn.Linear(self.num_codes, cfg.latent_dim, bias=False) if self.z_in_cond else None
             )
         else:
             self.prior_net = LatentFlowPrior(
@@ -237,10 +258,12 @@ class VariationalFlowPolicy(Policy):
 
     def _one_hot(self, z: Tensor) -> Tensor:
         if z.dtype in (torch.int32, torch.int64):
-            return F.one_hot(z, self.config.num_codes).float()
+            return F.one_hot(z, self.num_codes).float()
         return z
 
     def _gate_logits(self, z: Tensor) -> Tensor:
+        if self.best_assignment:  # code k is expert k
+            return self._one_hot(z) * 30.0
         if self.categorical:
             if z.dtype in (torch.int32, torch.int64):
                 return self.code_gate.weight.t()[z]
@@ -281,6 +304,8 @@ class VariationalFlowPolicy(Policy):
     # ---- training -------------------------------------------------------------------------
 
     def _loss(self, s: Tensor, a1: Tensor) -> tuple[Tensor, dict[str, Tensor]]:
+        if self.best_assignment:
+            return self._loss_best_expert(s, a1)
         cfg = self.config
         zero = a1.new_zeros(())
         q_in = torch.cat([a1.flatten(1), s], dim=-1)
@@ -340,6 +365,37 @@ class VariationalFlowPolicy(Policy):
         }
         return loss, info
 
+    def _loss_best_expert(self, s: Tensor, a1: Tensor) -> tuple[Tensor, dict[str, Tensor]]:
+        """Hard-EM training (``assignment="best"``): responsibilities from the experts' errors."""
+        cfg = self.config
+        k = self.num_experts
+        a0 = torch.randn_like(a1)
+        t = torch.rand(len(a1), device=a1.device)
+        a_t = a0 + t[:, None, None] * (a1 - a0)
+        v = self.decoder(a_t, t * TIME_SCALE, s)  # all experts: [K, B, H, A]
+        err = (v - (a1 - a0)).square().flatten(2).mean(-1)  # [K, B]
+        best = err.detach().argmin(0)  # E step: the responsible expert per chunk
+        weight = F.one_hot(best, k).to(err.dtype) * (1 - cfg.wta_epsilon) + cfg.wta_epsilon / k
+        loss_fm = (weight.t() * err).sum(0).mean()  # M step for the experts
+        logits_q = self.encoder(torch.cat([a1.flatten(1), s], dim=-1))
+        loss_q = F.cross_entropy(logits_q, best)  # amortised E step: q(k | a, s)
+        log_q = logits_q.log_softmax(-1).detach()
+        log_p = self.prior_net(s).log_softmax(-1)
+        kl = (log_q.exp() * (log_q - log_p)).sum(-1).mean()  # trains p(k | s) towards q
+        zero = a1.new_zeros(())
+        loss_ot = self._ot_loss(s, a1) if cfg.use_ot and cfg.ot_weight > 0 else zero
+        usage = F.one_hot(best, k).to(err.dtype).mean(0)
+        loss = loss_fm + loss_q + kl + cfg.ot_weight * loss_ot
+        info = {
+            "fm": loss_fm,
+            "kl": kl,
+            "posterior_ce": loss_q,
+            "balance": _kl_to_uniform(usage),
+            "ot": loss_ot,
+            "posterior_acc": (best == logits_q.argmax(-1)).float().mean(),
+        }
+        return loss, info
+
     def _ot_loss(self, s: Tensor, a1: Tensor) -> Tensor:
         """Entropic K-OT between prior-sampled one-step chunks and expert chunks (sub-batch)."""
         cfg = self.config
@@ -350,7 +406,9 @@ class VariationalFlowPolicy(Policy):
         a0 = torch.randn_like(a_n)
         t0 = torch.zeros(n, device=a1.device)
         v = self.decoder(a0, t0, self._decoder_cond(s_n, z))
-        if self.num_experts > 1:  # the argmax expert forward, gate/prior gradients backward
+        if self.best_assignment:  # z is a straight-through one-hot over the experts
+            v = torch.einsum("bk,kbha->bha", z, v)
+        elif self.num_experts > 1:  # the argmax expert forward, gate/prior gradients backward
             g = _straight_through((self._gate_logits(z) / cfg.gate_temperature).softmax(-1))
             v = torch.einsum("bk,kbha->bha", g, v)
         a_gen = (a0 + v).flatten(1)
