@@ -19,7 +19,13 @@ Two priors, chosen by ``prior`` (the DESIGN prototypes found the discrete one be
   and (2) a flow-matching loss for ``p_psi`` on stop-gradient posterior samples, an LSGM-style
   surrogate of the cross-entropy term that trains the prior only (two-stage-like learned prior).
 
-Loss (``L_total``, paper eq. "OT loss")::
+Training assigns chunks to experts in one of two ways (``assignment``). ``"best"`` (default,
+categorical prior): a hard EM step - the expert with the lowest velocity error takes the chunk,
+the posterior learns to predict that expert and the prior learns the posterior (see the field's
+docstring; this made the experts follow the demos' decisions on Avoiding, where ``"gate"`` did
+not). ``"gate"``: the loss below, with the gate of a posterior sample routing the chunk.
+
+Loss with ``assignment="gate"`` (``L_total``, paper eq. "OT loss")::
 
     L = L_MoE + kl_weight * KL + L_prior + balance_weight * L_balance + ot_weight * OT
     L_MoE = E sum_i g_i(z) ||v_i(a_t, t, s) - (a_1 - a_0)||^2      (paper eq. L_MoE)
@@ -89,13 +95,17 @@ class VFPConfig(PolicyConfig):
     """Train with the hard argmax gate in the forward pass (soft gradients), as at inference.
     Measured on the bimodal toy (500 steps): with the soft gate every expert learned the mode
     average (43% of samples between the modes with OT, 99% without); with this, 0%."""
-    assignment: str = "gate"
+    assignment: str = "best"
     """How training chunks reach experts. ``"gate"``: through the gate of a posterior code
-    sample (straight-through). ``"best"`` (categorical prior, MoE): hard-EM responsibilities -
+    sample (straight-through). ``"best"`` (categorical prior, MoE; the default - on Avoiding at
+    the quickstart budget it reached 0.49 success / 0.81 entropy vs 0.28 / 0.50 with ``"gate"``,
+    measured on the same seeds; the posterior's code carried almost no information about the
+    chunk with ``"gate"``): hard-EM responsibilities -
     the expert with the lowest velocity error on the chunk takes it (relaxed winner-take-all,
     ``wta_epsilon`` of the weight spread over the others), the posterior ``q(k | a, s)`` learns to
     predict that expert by cross-entropy, and the prior ``p(k | s)`` learns ``q`` by
-    ``KL(q || p)``; codes are then the experts (``num_codes`` is ignored)."""
+    ``KL(q || p)``; codes are then the experts (``num_codes`` is ignored). Applies to the
+    categorical prior with MoE; otherwise chunks always go through the gate."""
     wta_epsilon: float = 0.05
     """``assignment="best"``: share of the flow loss spread evenly over the non-winning experts
     (keeps every expert trained, against dead experts)."""
@@ -124,12 +134,9 @@ class VFPConfig(PolicyConfig):
             raise ConfigError(f"prior={self.prior!r}; expected one of {PRIORS}")
         if self.assignment not in ("gate", "best"):
             raise ConfigError(f"assignment={self.assignment!r}; expected 'gate' or 'best'")
-        if self.assignment == "best" and (
-            self.prior != "categorical" or not self.use_moe or self.condition_experts_on_z
-        ):
+        if self.assignment == "best" and self.use_moe and self.condition_experts_on_z:
             raise ConfigError(
-                "assignment='best' needs prior='categorical', use_moe=True and "
-                "condition_experts_on_z=False (each code is one expert)"
+                "assignment='best' needs condition_experts_on_z=False (each code is one expert)"
             )
         for name in ("num_experts", "num_codes", "latent_dim", "prior_steps", "ot_subsample"):
             if getattr(self, name) < 1:
@@ -210,7 +217,11 @@ class VariationalFlowPolicy(Policy):
         cfg = config
         self.categorical = cfg.prior == "categorical"
         self.num_experts = cfg.num_experts if cfg.use_moe else 1
-        self.best_assignment = cfg.assignment == "best"
+        # "best" needs one code per expert: with the diffusion prior or a single dense decoder
+        # there are none, and chunks reach the decoder through the gate as with "gate".
+        self.best_assignment = (
+            cfg.assignment == "best" and self.categorical and self.num_experts > 1
+        )
         self.num_codes = cfg.num_experts if self.best_assignment else cfg.num_codes
         # Networks that see z (dense decoder, or experts when asked) get it through the condition.
         self.z_in_cond = (not cfg.use_moe) or cfg.condition_experts_on_z

@@ -127,6 +127,28 @@ def test_same_seed_same_weights_on_cpu(name):
     assert not all(torch.equal(sa[k], sc[k]) for k in sa)
 
 
+@pytest.mark.parametrize(
+    "variant",
+    [
+        dict(assignment="gate"),
+        dict(assignment="gate", gate_straight_through=False),
+        dict(prior="diffusion", prior_steps=2),
+        dict(use_moe=False),
+        dict(num_experts=1),
+        dict(use_ot=False, num_experts=3),
+    ],
+    ids=["gate", "soft-gate", "diffusion-prior", "no-moe", "k1", "no-ot-k3"],
+)
+def test_vfp_variants_train_and_act(variant):
+    """Every switch the ablations use builds, trains and acts (one expert, one step)."""
+    policy = policies.train(tiny("vfp", **variant), ToyDataset(), quick(3))
+    obs = torch.zeros(4, 2, 1)
+    actions, info = policy.predict_action_chunk(obs, return_info=True)
+    assert torch.isfinite(actions).all() and policy.nfe == 1
+    assert info["expert"].shape == (4,)
+    assert int(info["expert"].max()) < max(1, policy.num_experts)
+
+
 def test_nfe_per_policy():
     assert tiny("dp").nfe == 10
     assert tiny("dp", num_inference_steps=4).nfe == 4
