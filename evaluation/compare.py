@@ -25,9 +25,10 @@ class Protocol:
     train_seeds: int
     n_eval_episodes: int
     batch_size: int = 256
-    #: Peak learning rate. 1e-3, not the DP reference's 1e-4 (tuned for a 256-channel UNet):
-    #: with the d3il residual MLP, DP at 6000 steps reached 0.38 success at 1e-3 vs 0.13 at 1e-4.
-    lr: float = 1e-3
+    #: Peak learning rate. 2e-3, not the DP reference's 1e-4 (tuned for a 256-channel UNet):
+    #: with the d3il residual MLP, DP on Avoiding reached 0.13 (1e-4, 6k steps), 0.38 (1e-3, 6k),
+    #: 0.65 (1e-3, 12k) and 0.80 (2e-3, 12k) success, measured on the same 100 seeds.
+    lr: float = 2e-3
     demo_seed: int = 0
     eval_seed: int = 10_000
     #: Per-policy training-step overrides (a method whose step costs more gets fewer steps).

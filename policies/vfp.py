@@ -106,6 +106,12 @@ class VFPConfig(PolicyConfig):
     predict that expert by cross-entropy, and the prior ``p(k | s)`` learns ``q`` by
     ``KL(q || p)``; codes are then the experts (``num_codes`` is ignored). Applies to the
     categorical prior with MoE; otherwise chunks always go through the gate."""
+    prior_temperature: float = 0.25
+    """Categorical prior: inference draws from ``softmax(logits / T)``; below 1 it sharpens the
+    prior's choice where it is nearly decided (fewer expert switches between replans) and keeps
+    even splits even. Training is unaffected. Measured on one Avoiding checkpoint (quickstart
+    budget, 100 episodes): T = 1 / 0.5 / 0.25 / 0.1 gave success 0.49 / 0.64 / 0.68 / 0.79 and
+    entropy 0.81 / 0.74 / 0.72 / 0.48."""
     wta_epsilon: float = 0.05
     """``assignment="best"``: share of the flow loss spread evenly over the non-winning experts
     (keeps every expert trained, against dead experts)."""
@@ -146,7 +152,7 @@ class VFPConfig(PolicyConfig):
                 raise ConfigError(f"{name} must be >= 1, got {getattr(self, name)}")
         if self.posterior_std is not None and self.posterior_std <= 0:
             raise ConfigError(f"posterior_std must be > 0 or None, got {self.posterior_std}")
-        for name in ("gate_temperature", "code_temperature", "ot_reg"):
+        for name in ("gate_temperature", "code_temperature", "ot_reg", "prior_temperature"):
             if getattr(self, name) <= 0:
                 raise ConfigError(f"{name} must be > 0, got {getattr(self, name)}")
 
@@ -299,6 +305,7 @@ class VariationalFlowPolicy(Policy):
         # Gumbel-max: an exact categorical draw in three elementwise ops (cheaper than
         # multinomial at batch 1, where VFP's latency is overhead-bound).
         u = torch.rand(logits.shape, generator=generator, device=logits.device)
+        logits = logits / self.config.prior_temperature
         return (logits - (-u.clamp_min(1e-20).log()).log()).argmax(-1)
 
     def _velocity_at_zero(self, a0: Tensor, s: Tensor, z: Tensor) -> tuple[Tensor, Tensor]:
