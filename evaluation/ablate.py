@@ -21,6 +21,9 @@ def ablation_variants(num_experts=(1, 2, 4, 8), ot_weights=(0.01, 0.1, 1.0)) -> 
         "VFP": {},
         "w/o OT": {"use_ot": False},
         "w/o MoE": {"use_moe": False},
+        # This project's design choices, each undone on its own.
+        "gate routing": {"assignment": "gate"},
+        "prior T=1": {"prior_temperature": 1.0},
     }
     for k in num_experts:
         if k != default.num_experts:

@@ -119,6 +119,8 @@ def diagnose(
     dec_prior = policy.decode(obs, z_prior, noise=noise).numpy()
     own = np.sqrt(((n_act(dec_post) - n_act(act)) ** 2).mean(-1))
     report["chunk_error_posterior_vs_own_chunk"] = _summary(own)
+    own_prior = np.sqrt(((n_act(dec_prior) - n_act(act)) ** 2).mean(-1))
+    report["chunk_error_prior_vs_own_chunk"] = _summary(own_prior)
     for name, dec in (("posterior", dec_post), ("prior", dec_prior)):
         err = _nearest_chunk_error(
             n_act(dec[:, lo:hi]), q_states, ref_states, ref_chunks, neighbours

@@ -332,3 +332,30 @@ def test_controller_replans_every_n_action_steps_per_env():
     assert calls == [3, 3, 1]  # only the reset env replans
     with pytest.raises(ValueError, match=r"expected \[num_envs, obs_dim\] = \[3, 1\]"):
         ctrl.act(np.zeros((2, 1)))
+
+
+def test_diagnostics_on_the_bimodal_toy():
+    """`vfp diagnose` on the toy: the posterior reconstructs each chunk's mode, the prior cannot
+    know it (half its draws pick the other mode), and the experts carry ~1 bit about the mode."""
+    import demos
+    from evaluation.diagnose import diagnose
+
+    toy = ToyDataset(n=256)
+    episodes = [
+        {
+            "observations": np.repeat(toy.obs[i, :1], 12, 0),
+            "actions": np.repeat(toy.action[i, :1], 12, 0),
+            "mode": int(toy.sign[i] > 0),
+        }
+        for i in range(len(toy))
+    ]
+    ds = demos.SequenceDataset.from_episodes(episodes, n_obs_steps=2, horizon=8, n_action_steps=4)
+    policy = tiny("vfp", mlp_width=64, mlp_depth=2, encoder_width=64, prior_width=64)
+    policy = policies.train(policy, ToyDataset(), quick(500, seed=1))
+    report = diagnose(policy, ds, n_windows=512)
+    post = report["chunk_error_posterior_vs_own_chunk"]["mean"]
+    prior = report["chunk_error_prior_vs_own_chunk"]["mean"]
+    assert post < 0.5 * prior, (post, prior)
+    assert report["alignment"]["mi_expert_mode_bits"] > 0.8, report["alignment"]
+    assert report["latent"]["kind"] == "categorical"
+    assert sum(report["gate"]["argmax_hist_posterior"]) == pytest.approx(1.0, abs=1e-3)
