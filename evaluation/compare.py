@@ -45,8 +45,9 @@ PROTOCOLS = {
     "quickstart": Protocol("quickstart", n_demos=200, train_steps=12000, train_seeds=1,
                            n_eval_episodes=100, policy_steps={"fp": 8000, "vfp": 7000}),
     # D3IL-like: more data, 3 training seeds, 480 evaluation rollouts; <= 60 min on 2 cores.
-    "paper": Protocol("paper", n_demos=480, train_steps=12000, train_seeds=3,
-                      n_eval_episodes=480),
+    # Not yet measured end to end; estimated ~55 min on 2 cores from the quickstart's step times.
+    "paper": Protocol("paper", n_demos=480, train_steps=16000, train_seeds=3,
+                      n_eval_episodes=480, policy_steps={"fp": 10000, "vfp": 9000}),
 }  # fmt: skip
 
 POLICY_LABELS = {"dp": "DP", "fp": "FlowPolicy", "fm": "FM", "vfp": "VFP"}
