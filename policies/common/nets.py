@@ -248,15 +248,41 @@ class FiLMResidualMLP(ExpertBackbone):
 
     def forward(self, x: Tensor, t: Tensor, cond: Tensor, expert: int | None = None) -> Tensor:
         c = self.cond_encoder(torch.cat([self.time_emb(t), cond], dim=-1))
-        h = self.inp(x.flatten(1), expert)
+        out = self._trunk(x.flatten(1), c, expert)
+        return out.unflatten(-1, (self.horizon, self.action_dim))
+
+    def _trunk(self, flat: Tensor, c: Tensor, expert: int | None) -> Tensor:
+        h = self.inp(flat, expert)
         film = self.film(c, expert).chunk(2 * self.depth, dim=-1)
         shape = (self.width,)
         for j in range(self.depth):
             y = self.lin1[j](F.layer_norm(h, shape), expert)
             y = F.mish(y * (1.0 + film[2 * j]) + film[2 * j + 1])
             h = h + self.lin2[j](y, expert)
-        out = self.out(F.mish(F.layer_norm(h, shape)), expert)
-        return out.unflatten(-1, (self.horizon, self.action_dim))
+        return self.out(F.mish(F.layer_norm(h, shape)), expert)
+
+    def forward_routed(self, x: Tensor, t: Tensor, cond: Tensor, expert_index: Tensor) -> Tensor:
+        """Each sample through its own expert in ONE batched pass: the samples are grouped by
+        expert into a zero-padded ``[K, max group, ...]`` block and every layer is one ``bmm``
+        (a pass per chosen expert cost 1.27x FP's latency at batch 64)."""
+        if self.num_experts == 1 or len(expert_index) == 1:
+            return super().forward_routed(x, t, cond, expert_index)
+        k, batch = self.num_experts, len(x)
+        c = self.cond_encoder(torch.cat([self.time_emb(t), cond], dim=-1))
+        counts = torch.bincount(expert_index, minlength=k)
+        order = torch.argsort(expert_index, stable=True)
+        group = expert_index[order]
+        slot = torch.arange(batch, device=x.device) - (torch.cumsum(counts, 0) - counts)[group]
+        width = int(counts.max())
+        flat = x.flatten(1)
+        xg = flat.new_zeros(k, width, flat.shape[1])
+        xg[group, slot] = flat[order]
+        cg = c.new_zeros(k, width, c.shape[1])
+        cg[group, slot] = c[order]
+        out = self._trunk(xg, cg, None)  # [K, width, H * A]
+        result = torch.empty_like(flat)
+        result[order] = out[group, slot]
+        return result.unflatten(-1, (self.horizon, self.action_dim))
 
 
 class _Conv1dBlock(nn.Module):
