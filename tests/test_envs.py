@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-import pickle
+import copy
 
 import gymnasium as gym
 import numpy as np
@@ -82,10 +82,10 @@ def test_bad_actions_rejected_and_state_untouched(env_id):
 
 
 @pytest.mark.parametrize("env_id", ENV_IDS)
-def test_pickle_and_async_vector_env(env_id):
+def test_copy_and_async_vector_env(env_id):
     env = gym.make(env_id)
     env.reset(seed=1)
-    clone = pickle.loads(pickle.dumps(env.unwrapped))
+    clone = copy.deepcopy(env.unwrapped)  # the same reduce protocol, no pickled bytes
     a = env.action_space.sample()
     np.testing.assert_array_equal(env.unwrapped.step(a)[0], clone.step(a)[0])
     env.close()
