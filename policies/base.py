@@ -23,7 +23,8 @@ import torch
 from safetensors.torch import save_file
 from torch import Tensor, nn
 
-from policies.common.io import atomic_write_dir, read_safetensors
+from policies.common.io import atomic_write_dir, cpu_state_dict, read_safetensors
+from policies.common.nets import build_backbone
 
 __all__ = [
     "CONFIG_NAME",
@@ -32,6 +33,7 @@ __all__ = [
     "Normalizer",
     "Policy",
     "PolicyConfig",
+    "SingleNetworkPolicy",
     "load_policy",
     "policy_classes",
 ]
@@ -382,8 +384,7 @@ class Policy(nn.Module, abc.ABC):
         """Write ``config.json`` and ``model.safetensors`` into an existing directory."""
         config = {"type": self.name, "format_version": FORMAT_VERSION, **self.config.to_dict()}
         (directory / CONFIG_NAME).write_text(json.dumps(config, indent=2) + "\n")
-        state = {k: v.detach().cpu().contiguous() for k, v in self.state_dict().items()}
-        save_file(state, directory / WEIGHTS_NAME, metadata={"type": self.name})
+        save_file(cpu_state_dict(self), directory / WEIGHTS_NAME, metadata={"type": self.name})
 
     def save_pretrained(self, path: str | os.PathLike) -> Path:
         """Save as a checkpoint directory; the write is atomic (see ``atomic_write_dir``)."""
@@ -409,6 +410,19 @@ class Policy(nn.Module, abc.ABC):
         _check_state(policy.state_dict(), state, path)
         policy.load_state_dict(state)
         return policy.eval()
+
+
+class SingleNetworkPolicy(Policy):
+    """A method with one backbone ``self.model`` evaluated ``num_inference_steps`` times per
+    chunk (DP, FP, FM); its config must have a ``num_inference_steps`` field."""
+
+    def __init__(self, config: PolicyConfig, stats: Mapping[str, Any] | None = None) -> None:
+        super().__init__(config, stats)
+        self.model = build_backbone(config, self.cond_dim)
+
+    @property
+    def nfe(self) -> int:
+        return self.config.num_inference_steps
 
 
 def load_policy(path: str | os.PathLike) -> Policy:

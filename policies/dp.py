@@ -11,8 +11,7 @@ import torch.nn.functional as F
 from diffusers import DDIMScheduler, DDPMScheduler
 from torch import Tensor
 
-from policies.base import ConfigError, Policy, PolicyConfig
-from policies.common.nets import build_backbone
+from policies.base import ConfigError, PolicyConfig, SingleNetworkPolicy
 
 __all__ = ["DiffusionPolicy", "DPConfig"]
 
@@ -39,7 +38,7 @@ class DPConfig(PolicyConfig):
             )
 
 
-class DiffusionPolicy(Policy):
+class DiffusionPolicy(SingleNetworkPolicy):
     """DP: a denoiser ``eps_theta(a_k, k, s)`` trained with the DDPM epsilon loss.
 
     Training: ``a_k = sqrt(abar_k) a + sqrt(1 - abar_k) eps`` with ``k ~ U{0..T-1}``, loss
@@ -53,7 +52,6 @@ class DiffusionPolicy(Policy):
 
     def __init__(self, config: DPConfig, stats: Mapping[str, Any] | None = None) -> None:
         super().__init__(config, stats)
-        self.model = build_backbone(config, self.cond_dim)
         schedule = dict(
             num_train_timesteps=config.num_train_timesteps,
             beta_schedule=config.beta_schedule,
@@ -65,10 +63,6 @@ class DiffusionPolicy(Policy):
         self.inference_scheduler.set_timesteps(config.num_inference_steps)
         # Python ints: indexing the scheduler with them avoids a tensor op per step.
         self._timesteps = [int(t) for t in self.inference_scheduler.timesteps]
-
-    @property
-    def nfe(self) -> int:
-        return self.config.num_inference_steps
 
     def _loss(self, s: Tensor, a1: Tensor) -> tuple[Tensor, dict[str, Tensor]]:
         eps = torch.randn_like(a1)

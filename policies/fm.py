@@ -3,16 +3,13 @@
 from __future__ import annotations
 
 import dataclasses
-from collections.abc import Mapping
-from typing import Any
 
 import torch
 import torch.nn.functional as F
 from torch import Tensor
 
-from policies.base import ConfigError, Policy, PolicyConfig
+from policies.base import ConfigError, PolicyConfig, SingleNetworkPolicy
 from policies.common.flow import TIME_SCALE, euler_sample
-from policies.common.nets import build_backbone
 
 __all__ = ["FlowMatchingPolicy", "FMConfig"]
 
@@ -30,7 +27,7 @@ class FMConfig(PolicyConfig):
             raise ConfigError(f"num_inference_steps must be >= 1, got {self.num_inference_steps}")
 
 
-class FlowMatchingPolicy(Policy):
+class FlowMatchingPolicy(SingleNetworkPolicy):
     """FM: ``v_theta(a_t, t, s)`` regressed on ``a_1 - a_0`` along ``a_t = (1 - t) a_0 + t a_1``.
 
     This is the paper's L_FM (section 3) with ``a_0 ~ N(0, I)`` independent of the data. With one
@@ -40,14 +37,6 @@ class FlowMatchingPolicy(Policy):
 
     name = "fm"
     config_class = FMConfig
-
-    def __init__(self, config: FMConfig, stats: Mapping[str, Any] | None = None) -> None:
-        super().__init__(config, stats)
-        self.model = build_backbone(config, self.cond_dim)
-
-    @property
-    def nfe(self) -> int:
-        return self.config.num_inference_steps
 
     def _loss(self, s: Tensor, a1: Tensor) -> tuple[Tensor, dict[str, Tensor]]:
         a0 = torch.randn_like(a1)

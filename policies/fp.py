@@ -3,15 +3,12 @@
 from __future__ import annotations
 
 import dataclasses
-from collections.abc import Mapping
-from typing import Any
 
 import torch
 from torch import Tensor
 
-from policies.base import ConfigError, Policy, PolicyConfig
+from policies.base import ConfigError, PolicyConfig, SingleNetworkPolicy
 from policies.common.flow import TIME_SCALE, euler_sample
-from policies.common.nets import build_backbone
 
 __all__ = ["FlowPolicy", "FPConfig"]
 
@@ -41,7 +38,7 @@ class FPConfig(PolicyConfig):
             raise ConfigError(f"need 0 <= eps < 1 and delta > 0, got {self.eps}, {self.delta}")
 
 
-class FlowPolicy(Policy):
+class FlowPolicy(SingleNetworkPolicy):
     """FP: consistency flow matching (Yang et al. 2024) as FlowPolicy trains it.
 
     With ``x_t = t a_1 + (1 - t) a_0`` and ``r = min(t + delta, 1)``, the segment containing ``t``
@@ -57,14 +54,6 @@ class FlowPolicy(Policy):
 
     name = "fp"
     config_class = FPConfig
-
-    def __init__(self, config: FPConfig, stats: Mapping[str, Any] | None = None) -> None:
-        super().__init__(config, stats)
-        self.model = build_backbone(config, self.cond_dim)
-
-    @property
-    def nfe(self) -> int:
-        return self.config.num_inference_steps
 
     def _loss(self, s: Tensor, a1: Tensor) -> tuple[Tensor, dict[str, Tensor]]:
         cfg = self.config

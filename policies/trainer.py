@@ -27,7 +27,7 @@ from safetensors.torch import save_file
 from tqdm.auto import tqdm
 
 from policies.base import Policy
-from policies.common.io import atomic_write_dir, read_safetensors
+from policies.common.io import atomic_write_dir, cpu_state_dict, read_safetensors
 
 __all__ = ["TrainConfig", "TrainDataset", "train"]
 
@@ -84,6 +84,11 @@ class TrainConfig:
             raise ValueError("steps, batch_size and log_every must be >= 1")
         if self.checkpoint_every is not None and self.checkpoint_every < 1:
             raise ValueError(f"checkpoint_every must be >= 1 or None, got {self.checkpoint_every}")
+
+    @property
+    def effective_warmup(self) -> int:
+        """Warm-up steps actually used: ``warmup_steps`` capped at ``steps // 10``."""
+        return min(self.warmup_steps, self.steps // 10)
 
     def to_dict(self) -> dict[str, Any]:
         d = dataclasses.asdict(self)
@@ -150,7 +155,7 @@ def train(
     optimizer = torch.optim.AdamW(
         params, lr=config.lr, betas=config.betas, weight_decay=config.weight_decay
     )
-    warmup = min(config.warmup_steps, config.steps // 10)
+    warmup = config.effective_warmup
     rng = np.random.default_rng(config.seed)
     step, history = 0, []
     if resume:
@@ -241,10 +246,6 @@ def _same_stats(a: dict, b: dict) -> bool:
         return False
 
 
-def _cpu_state(module: torch.nn.Module) -> dict[str, torch.Tensor]:
-    return {k: v.detach().cpu().contiguous() for k, v in module.state_dict().items()}
-
-
 def _save_state(
     out: Path,
     policy: Policy,
@@ -276,7 +277,7 @@ def _save_state(
         "train_config": config.to_dict(),
         "scheduler": {
             "name": "linear_warmup_cosine",
-            "warmup_steps": min(config.warmup_steps, config.steps // 10),
+            "warmup_steps": config.effective_warmup,
             "total_steps": config.steps,
             "last_step": step,
         },
@@ -290,8 +291,8 @@ def _save_state(
         (tmp / "history.json").write_text(json.dumps(history, indent=1) + "\n")
         sd = tmp / STATE_DIR
         sd.mkdir()
-        save_file(_cpu_state(policy), sd / "model.safetensors")
-        save_file(_cpu_state(ema), sd / "ema.safetensors")
+        save_file(cpu_state_dict(policy), sd / "model.safetensors")
+        save_file(cpu_state_dict(ema), sd / "ema.safetensors")
         save_file(opt_tensors, sd / "optimizer.safetensors")
         save_file(rng_tensors, sd / "rng.safetensors")
         (sd / "state.json").write_text(json.dumps(state, indent=1) + "\n")

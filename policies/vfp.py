@@ -316,7 +316,8 @@ class VariationalFlowPolicy(Policy):
             return self.decoder(a0, t0, cond), torch.zeros(
                 len(a0), dtype=torch.long, device=a0.device
             )
-        expert = self._gate_logits(z).argmax(-1)
+        # With one code per expert the code IS the argmax expert: no gate lookup needed.
+        expert = z if self.best_assignment else self._gate_logits(z).argmax(-1)
         return self.decoder.forward_routed(a0, t0, cond, expert), expert
 
     # ---- training -------------------------------------------------------------------------

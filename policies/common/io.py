@@ -13,7 +13,7 @@ from pathlib import Path
 import torch
 from safetensors.torch import load_file
 
-__all__ = ["atomic_write_dir", "read_safetensors"]
+__all__ = ["atomic_write_dir", "cpu_state_dict", "read_safetensors"]
 
 
 def _exchange(a: Path, b: Path) -> bool:
@@ -64,6 +64,11 @@ def atomic_write_dir(target: str | os.PathLike, write: Callable[[Path], None]) -
         raise
     shutil.rmtree(tmp, ignore_errors=True)  # now holds the previous version
     return target
+
+
+def cpu_state_dict(module: torch.nn.Module) -> dict[str, torch.Tensor]:
+    """``module.state_dict()`` as contiguous CPU tensors, ready for ``safetensors.save_file``."""
+    return {k: v.detach().cpu().contiguous() for k, v in module.state_dict().items()}
 
 
 def read_safetensors(path: Path, what: str) -> dict[str, torch.Tensor]:
