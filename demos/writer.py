@@ -26,9 +26,12 @@ from demos.rollout import Episode, run_expert_episode
 PARALLEL_MIN_EPISODES = 400
 
 
-def default_dataset_id(env_id: str) -> str:
-    """``vfp/Avoiding-v0`` -> ``vfp/avoiding/scripted-v0``."""
+def default_dataset_id(env_id: str, env_kwargs: dict | None = None) -> str:
+    """``vfp/Avoiding-v0`` -> ``vfp/avoiding/scripted-v0``; Sorting carries its number of
+    boxes: ``vfp/Sorting-v0`` (``num_boxes=6``) -> ``vfp/sorting-6/scripted-v0`` (default 4)."""
     name = env_id.split("/")[-1].rsplit("-v", 1)[0].lower()
+    if name == "sorting":
+        name += f"-{int((env_kwargs or {}).get('num_boxes', 4))}"
     return f"vfp/{name}/scripted-v0"
 
 
@@ -87,10 +90,10 @@ def episode_modes(seed: int, n: int, num_modes: int) -> list[int]:
     return rng.permutation(modes).tolist()
 
 
-def _run_chunk(args: tuple[str, Sequence[int], Sequence[int]]) -> list[Episode]:
-    env_id, seeds, modes = args
-    env = gym.make(env_id)
-    expert = make_expert(env_id)
+def _run_chunk(args: tuple[str, Sequence[int], Sequence[int], dict]) -> list[Episode]:
+    env_id, seeds, modes, env_kwargs = args
+    env = gym.make(env_id, **env_kwargs)
+    expert = make_expert(env_id, env_kwargs)
     try:
         return [run_expert_episode(env, expert, s, m) for s, m in zip(seeds, modes, strict=True)]
     finally:
@@ -104,11 +107,14 @@ def collect_episodes(
     mode: int | None = None,
     workers: int | None = None,
     progress: bool = True,
+    env_kwargs: dict | None = None,
 ) -> tuple[list[Episode], int]:
     """Roll out the expert until ``n_episodes`` succeeded; return (kept, dropped count)."""
     if n_episodes <= 0:
         raise ValueError(f"n_episodes must be a positive number of episodes, got {n_episodes}")
-    expert = make_expert(env_id)
+    env_kwargs = dict(env_kwargs or {})
+    gym.make(env_id, **env_kwargs).close()  # bad arguments fail here, before any work
+    expert = make_expert(env_id, env_kwargs)
     if mode is not None:
         if not (isinstance(mode, int) and 0 <= mode < expert.num_modes):
             raise ValueError(
@@ -130,7 +136,7 @@ def collect_episodes(
         modes = (
             [mode] * n if mode is not None else episode_modes(seed + offset, n, expert.num_modes)
         )
-        for episodes in _map_chunks(env_id, seeds, modes, workers):
+        for episodes in _map_chunks(env_id, seeds, modes, workers, env_kwargs):
             good = [ep for ep in episodes if ep.success]
             dropped += len(episodes) - len(good)
             kept.extend(good)
@@ -141,11 +147,12 @@ def collect_episodes(
 
 
 def _map_chunks(
-    env_id: str, seeds: list[int], modes: list[int], workers: int
+    env_id: str, seeds: list[int], modes: list[int], workers: int, env_kwargs: dict
 ) -> Iterator[list[Episode]]:
     chunk = max(1, min(50, len(seeds) // max(1, workers * 4)))
     jobs = [
-        (env_id, seeds[i : i + chunk], modes[i : i + chunk]) for i in range(0, len(seeds), chunk)
+        (env_id, seeds[i : i + chunk], modes[i : i + chunk], env_kwargs)
+        for i in range(0, len(seeds), chunk)
     ]
     if workers <= 1:
         yield from map(_run_chunk, jobs)
@@ -176,6 +183,7 @@ def write_dataset(
     episodes: Sequence[Episode],
     overwrite: bool = False,
     extra_files: dict[str, str] | None = None,
+    env_kwargs: dict | None = None,
 ) -> Path:
     """Write ``episodes`` as Minari dataset ``dataset_id``, atomically.
 
@@ -213,7 +221,7 @@ def write_dataset(
             minari.create_dataset_from_buffers(
                 dataset_id=dataset_id,
                 buffer=buffers,
-                env=env_id,
+                env=_env_spec(env_id, env_kwargs),
                 algorithm_name=f"scripted expert ({make_expert(env_id).__class__.__name__})",
                 author="vfp-suite",
                 description=(
@@ -235,6 +243,17 @@ def write_dataset(
     finally:
         shutil.rmtree(staging, ignore_errors=True)
     return final
+
+
+def _env_spec(env_id: str, env_kwargs: dict | None):
+    """The spec Minari records, with the env's arguments (``recover_environment`` rebuilds
+    the same env, e.g. Sorting with 6 boxes)."""
+    if not env_kwargs:
+        return env_id
+    env = gym.make(env_id, **env_kwargs)
+    spec = env.spec
+    env.close()
+    return spec
 
 
 def _check_dataset_id(dataset_id: str) -> None:
@@ -268,18 +287,23 @@ def generate_dataset(
     overwrite: bool = False,
     workers: int | None = None,
     progress: bool = True,
+    env_kwargs: dict | None = None,
 ) -> GenerationSummary:
-    """Roll out the scripted expert of ``env_id`` and write a Minari dataset; see the CLI
-    ``vfp demos generate``. Returns a summary (kept/dropped, mode histogram, location)."""
-    dataset_id = dataset_id or default_dataset_id(env_id)
+    """Roll out the scripted expert of ``env_id`` (made with ``env_kwargs``) and write a Minari
+    dataset; see the CLI ``vfp demos generate``. Returns a summary (kept/dropped, mode
+    histogram, location)."""
+    env_kwargs = dict(env_kwargs or {})
+    dataset_id = dataset_id or default_dataset_id(env_id, env_kwargs)
     _check_dataset_id(dataset_id)
     if dataset_path(dataset_id).exists() and not overwrite:
         raise FileExistsError(
             f"dataset {dataset_id!r} already exists at {dataset_path(dataset_id)}; pass "
             "--overwrite (overwrite=True) to replace it, or choose another --dataset-id"
         )
-    episodes, dropped = collect_episodes(env_id, n_episodes, seed, mode, workers, progress)
-    env = gym.make(env_id)
+    episodes, dropped = collect_episodes(
+        env_id, n_episodes, seed, mode, workers, progress, env_kwargs
+    )
+    env = gym.make(env_id, **env_kwargs)
     names = tuple(env.unwrapped.mode_names)
     clearance = None
     if hasattr(env.unwrapped, "observation_clearance"):  # tasks with obstacles
@@ -301,6 +325,7 @@ def generate_dataset(
         {
             "env_id": env_id,
             "seed": seed,
+            "env_kwargs": env_kwargs,
             "kept": summary.kept,
             "dropped": dropped,
             "mode_counts": {str(k): v for k, v in summary.mode_counts.items()},
@@ -309,6 +334,6 @@ def generate_dataset(
         indent=2,
     )
     summary.path = write_dataset(
-        dataset_id, env_id, episodes, overwrite, {"generation_summary.json": record}
+        dataset_id, env_id, episodes, overwrite, {"generation_summary.json": record}, env_kwargs
     )
     return summary

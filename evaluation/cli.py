@@ -34,6 +34,7 @@ def cmd_demos_generate(args: argparse.Namespace) -> int:
         dataset_id=args.dataset_id,
         overwrite=args.overwrite,
         workers=args.workers,
+        env_kwargs=_env_kwargs(args.env_kwargs),
     )
     print(summary.format())
     return 0
@@ -82,6 +83,7 @@ def cmd_eval(args: argparse.Namespace) -> int:
         seed=args.seed,
         num_envs=args.num_envs,
         env_kwargs=_env_kwargs(args.env_kwargs),
+        rollouts_per_context=args.rollouts_per_context,
     )
     print(result.summary())
     out = args.out or Path(ckpts[0]) / "eval.json"
@@ -111,6 +113,8 @@ def cmd_compare(args: argparse.Namespace) -> int:
         dataset_id=args.dataset,
         n_episodes=args.episodes,
         device=args.device,
+        env_kwargs=_env_kwargs(args.env_kwargs),
+        rollouts_per_context=args.rollouts_per_context,
     )
     return 0
 
@@ -147,6 +151,12 @@ def cmd_quickstart(args: argparse.Namespace) -> int:
     return 0
 
 
+CONTEXT_HELP = (
+    "rollouts per start context (> 1: also D3IL's context-conditional entropy; "
+    "default 1, or the task's own for vfp compare)"
+)
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="vfp",
@@ -164,6 +174,7 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--dataset-id", default=None, help="default vfp/<task>/scripted-v0")
     g.add_argument("--overwrite", action="store_true", help="replace an existing dataset")
     g.add_argument("--workers", type=int, default=None, help="processes (default: auto)")
+    g.add_argument("--env-kwargs", nargs="*", metavar="KEY=VALUE", help="e.g. num_boxes=6")
     g.set_defaults(func=cmd_demos_generate)
     pl = demos_sub.add_parser("plot", help="PNG of all demo trajectories over the task map")
     pl.add_argument("dataset_id")
@@ -191,7 +202,8 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--episodes", type=int, default=100)
     e.add_argument("--seed", type=int, default=10_000, help="evaluation seed (shared)")
     e.add_argument("--num-envs", type=int, default=None)
-    e.add_argument("--env-kwargs", nargs="*", metavar="KEY=VALUE")
+    e.add_argument("--env-kwargs", nargs="*", metavar="KEY=VALUE", help="e.g. num_boxes=6")
+    e.add_argument("--rollouts-per-context", type=int, default=1, help=CONTEXT_HELP)
     e.add_argument("--out", type=Path, default=None, help="JSON path (default CKPT/eval.json)")
     e.set_defaults(func=cmd_eval)
 
@@ -208,6 +220,8 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("--dataset", default=None, help="default vfp/<task>/scripted-v0")
     c.add_argument("--episodes", type=int, default=None, help="evaluation rollouts")
     c.add_argument("--device", default=None)
+    c.add_argument("--env-kwargs", nargs="*", metavar="KEY=VALUE", help="e.g. num_boxes=6")
+    c.add_argument("--rollouts-per-context", type=int, default=None, help=CONTEXT_HELP)
     c.set_defaults(func=cmd_compare)
 
     d = sub.add_parser("diagnose", help="why a VFP works or not (latents, gate, modes)")
@@ -236,9 +250,11 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
+    from gymnasium.error import Error as GymError
+
     try:
         return int(args.func(args) or 0)
-    except (ValueError, FileNotFoundError, FileExistsError, KeyError) as err:
+    except (ValueError, FileNotFoundError, FileExistsError, KeyError, GymError) as err:
         print(f"vfp {args.command}: error: {err}", file=sys.stderr)
         return 2
 

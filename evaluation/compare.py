@@ -50,20 +50,50 @@ PROTOCOLS = {
                       n_eval_episodes=480, policy_steps={"fp": 10000, "vfp": 9000}),
 }  # fmt: skip
 
+#: Rollouts per start context ``vfp compare`` uses by default, per task with random starts
+#: (D3IL's context-conditional entropy; Avoiding's start is fixed).
+CONTEXT_ROLLOUTS = {"vfp/Pushing-v0": 4, "vfp/Sorting-v0": 4}
+
 POLICY_LABELS = {"dp": "DP", "fp": "FlowPolicy", "fm": "FM", "vfp": "VFP"}
 
 
-def ensure_dataset(env_id: str, dataset_id: str | None, protocol: Protocol) -> str:
-    """The dataset to train on, generated with the protocol's size if it does not exist."""
+def ensure_dataset(
+    env_id: str, dataset_id: str | None, protocol: Protocol, env_kwargs: dict | None = None
+) -> str:
+    """The dataset to train on; generated with the protocol's size and seed if absent.
+
+    An explicit ``dataset_id`` is used as it is (generated with the protocol's budget if it
+    does not exist). Without one, the default ``vfp/<task>/scripted-v0`` is used only when it
+    holds exactly ``protocol.n_demos`` demos from ``protocol.demo_seed``; otherwise the
+    protocol's own ``vfp/<task>/scripted-<n>-v0`` is used (so the 480-demo paper protocol
+    never trains silently on the 200-demo quickstart set, whichever ran first).
+    """
     import demos
 
-    dataset_id = dataset_id or demos.default_dataset_id(env_id)
+    if dataset_id is None:
+        dataset_id = demos.default_dataset_id(env_id, env_kwargs)
+        if demos.dataset_path(dataset_id).exists() and not _matches(dataset_id, protocol):
+            dataset_id = dataset_id.replace("-v0", f"-{protocol.n_demos}-v0")
     if not demos.dataset_path(dataset_id).exists():
         summary = demos.generate_dataset(
-            env_id, protocol.n_demos, seed=protocol.demo_seed, dataset_id=dataset_id
-        )
+            env_id, protocol.n_demos, seed=protocol.demo_seed, dataset_id=dataset_id,
+            env_kwargs=env_kwargs,
+        )  # fmt: skip
         print(summary.format().split("\n  mode")[0])
+    else:
+        print(f"using dataset {dataset_id} ({demos.dataset_path(dataset_id)})")
     return dataset_id
+
+
+def _matches(dataset_id: str, protocol: Protocol) -> bool:
+    """Whether a generated dataset has the protocol's demo count and generator seed."""
+    import demos
+
+    summary = demos.dataset_path(dataset_id) / "generation_summary.json"
+    if not summary.exists():
+        return False
+    record = json.loads(summary.read_text())
+    return record.get("kept") == protocol.n_demos and record.get("seed") == protocol.demo_seed
 
 
 def train_policy(
@@ -136,13 +166,19 @@ def format_table(results: dict[str, EvalResult]) -> str:
     return "\n".join(lines)
 
 
-def write_plots(results: dict[str, EvalResult], env_id: str, out: Path, max_traj: int = 60):
+def write_plots(
+    results: dict[str, EvalResult],
+    env_id: str,
+    out: Path,
+    max_traj: int = 60,
+    env_kwargs: dict[str, Any] | None = None,
+):
     """Trajectory panels (2-D tasks) and the mode-histogram chart; returns written paths."""
     import gymnasium as gym
 
-    from evaluation.plots import plot_mode_histograms, plot_trajectory_panels
+    from evaluation.plots import object_paths, plot_mode_histograms, plot_trajectory_panels
 
-    env = gym.make(env_id)
+    env = gym.make(env_id, **(env_kwargs or {}))
     unwrapped = env.unwrapped
     names = tuple(getattr(unwrapped, "mode_names", ()))
     geometry = unwrapped.map_geometry() if hasattr(unwrapped, "map_geometry") else None
@@ -170,6 +206,7 @@ def write_plots(results: dict[str, EvalResult], env_id: str, out: Path, max_traj
                 "colours_by": colours,
                 "colour_count": count,
                 "failed": [not s for s in r.episode_success[:max_traj]],
+                "objects": object_paths(r.trajectories[:max_traj], geometry),
                 "label": label + " (dotted: failed)",
             })  # fmt: skip
         paths["trajectories"] = plot_trajectory_panels(
@@ -200,9 +237,16 @@ def compare(
     device: str | None = None,
     overrides: dict[str, dict[str, Any]] | None = None,
     progress: bool = True,
+    env_kwargs: dict[str, Any] | None = None,
+    rollouts_per_context: int | None = None,
 ) -> dict[str, EvalResult]:
     """Train each policy (or load ``checkpoints[policy]``), evaluate all on the same seeds,
-    print the table, and write ``results.json``, checkpoints, plots (and videos) into ``out``."""
+    print the table, and write ``results.json``, checkpoints, plots (and videos) into ``out``.
+
+    ``env_kwargs`` are the env's arguments (e.g. Sorting's ``num_boxes``), used for the demos
+    and every rollout. ``rollouts_per_context`` > 1 repeats each start context so the
+    context-conditional entropy is reported (D3IL's metric for tasks with random starts);
+    by default it is the task's ``CONTEXT_ROLLOUTS`` (1 for Avoiding, whose start is fixed)."""
     import policies as policy_zoo
 
     proto = PROTOCOLS[protocol] if isinstance(protocol, str) else protocol
@@ -224,7 +268,11 @@ def compare(
     checkpoints = checkpoints or {}
     start = time.perf_counter()
     needs_data = any(name not in checkpoints for name in policies)
-    dataset_id = ensure_dataset(env_id, dataset_id, proto) if needs_data else dataset_id
+    env_kwargs = dict(env_kwargs or {})
+    if rollouts_per_context is None:
+        rollouts_per_context = CONTEXT_ROLLOUTS.get(env_id, 1)
+    if needs_data:
+        dataset_id = ensure_dataset(env_id, dataset_id, proto, env_kwargs)
     results: dict[str, EvalResult] = {}
     timings: dict[str, float] = {}
     dataset = None
@@ -247,13 +295,14 @@ def compare(
         results[name] = evaluate(
             trained if len(trained) > 1 else trained[0], env_id,
             n_episodes=proto.n_eval_episodes, seed=proto.eval_seed, progress=progress, name=name,
+            env_kwargs=env_kwargs, rollouts_per_context=rollouts_per_context,
         )  # fmt: skip
         print(results[name].summary())
     wall = time.perf_counter() - start
     table = format_table(results)
     print()
     print(table)
-    paths = write_plots(results, env_id, out)
+    paths = write_plots(results, env_id, out, env_kwargs=env_kwargs)
     if video:
         import policies as zoo
         from evaluation.video import record_video
@@ -264,8 +313,9 @@ def compare(
             )
             agent = zoo.ActionChunkController(zoo.load_policy(ckpt), num_envs=1)
             paths[f"video_{name}"] = record_video(
-                agent, env_id, out / f"video_{name}.mp4", seed=proto.eval_seed
-            )
+                agent, env_id, out / f"video_{name}.mp4", seed=proto.eval_seed,
+                env_kwargs=env_kwargs,
+            )  # fmt: skip
     record = {
         "env_id": env_id,
         "protocol": proto.name,
@@ -274,6 +324,8 @@ def compare(
         "train_steps": {n: proto.steps_for(n) for n in policies if n not in checkpoints},
         "train_seeds": proto.train_seeds,
         "eval_seed": proto.eval_seed,
+        "env_kwargs": env_kwargs,
+        "rollouts_per_context": rollouts_per_context,
         "wall_time_s": wall,
         "timings_s": timings,
         "policies": {name: r.to_dict() for name, r in results.items()},

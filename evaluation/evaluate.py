@@ -113,10 +113,12 @@ class ExpertAgent:
 
     name = "expert"
 
-    def __init__(self, env_id: str, num_envs: int, seed: int = 0) -> None:
+    def __init__(
+        self, env_id: str, num_envs: int, seed: int = 0, env_kwargs: dict | None = None
+    ) -> None:
         import demos
 
-        self.experts = [demos.make_expert(env_id) for _ in range(num_envs)]
+        self.experts = [demos.make_expert(env_id, env_kwargs) for _ in range(num_envs)]
         self.rng = np.random.default_rng(seed)
         self.pending = np.ones(num_envs, dtype=bool)
 
@@ -273,7 +275,11 @@ def _evaluate_one(
     )
     try:
         if is_expert:
-            agent, label, policy_obj = ExpertAgent(env_id, num_envs, seed), "expert", None
+            agent, label, policy_obj = (
+                ExpertAgent(env_id, num_envs, seed, env_kwargs),
+                "expert",
+                None,
+            )
         else:
             _check_dims(policy, env, env_id)
             import policies

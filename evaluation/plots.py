@@ -36,10 +36,15 @@ def _save(fig, path: str | Path) -> Path:
 
 
 def draw_map(ax, geometry: Mapping[str, Any]) -> None:
-    """Obstacles, finish line and start of a 2-D task (``env.unwrapped.map_geometry()``)."""
+    """Obstacles, targets, zones, finish line and start of a 2-D task
+    (``env.unwrapped.map_geometry()``)."""
     plt = _pyplot()
     for x, y, r in geometry.get("circles", []):
         ax.add_patch(plt.Circle((x, y), r, color=(0.8, 0.15, 0.15), zorder=3))
+    for x, y, r in geometry.get("targets", []):
+        ax.add_patch(plt.Circle((x, y), r, fill=False, color="0.35", lw=1.2, ls="--", zorder=1))
+    for ((x0, x1), (y0, y1)), colour in geometry.get("zones", []):
+        ax.add_patch(plt.Rectangle((x0, y0), x1 - x0, y1 - y0, color=colour, alpha=0.15, zorder=0))
     if "finish_y" in geometry:
         ax.axhline(geometry["finish_y"], color="green", lw=1.5, ls="--", zorder=1)
     if "start" in geometry:
@@ -61,8 +66,9 @@ def plot_trajectory_panels(
     """One panel per entry of ``panels``; each entry has ``title``, ``trajectories`` (list of
     [T, 2] xy arrays), ``colours_by`` (per trajectory one int - its mode - or an int array with
     one id per point, e.g. the expert that planned each step), optional
-    ``colour_count`` (number of distinct ids, default ``num_modes``), ``label`` for the legend
-    and ``failed`` (bools: failed rollouts are drawn dashed)."""
+    ``colour_count`` (number of distinct ids, default ``num_modes``), ``label`` for the legend,
+    ``failed`` (bools: failed rollouts are drawn dashed) and ``objects`` (thin grey-coloured
+    object paths drawn underneath, as from :func:`object_paths`)."""
     plt = _pyplot()
     from matplotlib.collections import LineCollection
 
@@ -72,6 +78,9 @@ def plot_trajectory_panels(
         draw_map(ax, geometry)
         count = panel.get("colour_count", num_modes)
         failed = panel.get("failed", [False] * len(panel["trajectories"]))
+        for xy, colour in panel.get("objects", []):
+            ax.plot(xy[:, 0], xy[:, 1], color=colour, lw=0.6, alpha=0.35, zorder=1)
+            ax.plot(xy[-1, 0], xy[-1, 1], marker="s", color=colour, ms=2.5, alpha=0.5, zorder=1)
         for traj, cid, bad in zip(panel["trajectories"], panel["colours_by"], failed, strict=True):
             traj = np.asarray(traj)
             ids = np.atleast_1d(np.asarray(cid))
@@ -90,6 +99,17 @@ def plot_trajectory_panels(
     if suptitle:
         fig.suptitle(suptitle, fontsize=10)
     return _save(fig, path)
+
+
+def object_paths(observations: Sequence[np.ndarray], geometry: Mapping[str, Any]) -> list:
+    """(xy path, colour) of every object (box) per recorded observation sequence, for tasks
+    whose ``map_geometry()`` names ``box_slices`` and ``box_colours``; empty otherwise."""
+    slices, colours = geometry.get("box_slices", []), geometry.get("box_colours", [])
+    return [
+        (np.asarray(obs)[:, lo:hi], colour)
+        for obs in observations
+        for (lo, hi), colour in zip(slices, colours, strict=True)
+    ]
 
 
 def plot_mode_histograms(
@@ -127,11 +147,12 @@ def plot_dataset(dataset_id: str, path: str | Path, max_episodes: int | None = N
         )
     geometry = unwrapped.map_geometry()
     lo, hi = geometry["xy_slice"]
-    trajs, modes = [], []
+    trajs, modes, observations = [], [], []
     for i, ep in enumerate(data.iterate_episodes()):
         if max_episodes is not None and i >= max_episodes:
             break
-        trajs.append(np.asarray(ep.observations)[:, lo:hi])
+        observations.append(np.asarray(ep.observations))
+        trajs.append(observations[-1][:, lo:hi])
         info = ep.infos or {}
         modes.append(int(np.asarray(info.get("demo_mode", info.get("mode", [-1])))[-1]))
     num_modes = unwrapped.num_modes
@@ -143,6 +164,8 @@ def plot_dataset(dataset_id: str, path: str | Path, max_episodes: int | None = N
                 "title": f"{dataset_id}: {len(trajs)} demos, {present}/{num_modes} modes",
                 "trajectories": trajs,
                 "colours_by": modes,
+                "objects": object_paths(observations, geometry),
+                "label": "rod coloured by mode; thin: box paths",
             }
         ],
         geometry,

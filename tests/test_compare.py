@@ -76,3 +76,22 @@ def test_vfp_ablate_end_to_end(tmp_path):
 def test_compare_bad_input():
     assert main(["compare", "--policies", "dp,nope", "--train-steps", "1"]) == 2
     assert main(["compare", "--env", "vfp/Nope-v0", "--checkpoints", "dp=/nonexistent"]) == 2
+
+
+def test_protocol_dataset_has_the_protocols_size(tmp_path, monkeypatch):
+    """A protocol never trains on a default dataset of another size (e.g. paper after
+    quickstart): it gets its own, and reuses it when asked again."""
+    import demos
+    from evaluation.compare import Protocol, ensure_dataset
+
+    monkeypatch.setenv("MINARI_DATASETS_PATH", str(tmp_path))
+    small = Protocol("small", n_demos=3, train_steps=1, train_seeds=1, n_eval_episodes=1)
+    large = Protocol("large", n_demos=5, train_steps=1, train_seeds=1, n_eval_episodes=1)
+    first = ensure_dataset("vfp/Avoiding-v0", None, small)
+    second = ensure_dataset("vfp/Avoiding-v0", None, large)
+    assert first != second
+    assert demos.load_minari(first).total_episodes == 3
+    assert demos.load_minari(second).total_episodes == 5
+    stamp = demos.dataset_path(second).stat().st_mtime_ns
+    assert ensure_dataset("vfp/Avoiding-v0", None, large) == second
+    assert demos.dataset_path(second).stat().st_mtime_ns == stamp  # reused, not regenerated

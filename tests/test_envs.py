@@ -12,6 +12,11 @@ from gymnasium.utils.env_checker import check_env
 import vfp_envs
 
 ENV_IDS = list(vfp_envs.ENV_IDS)
+#: Every id with its default arguments, plus the other Sorting sizes.
+ENV_CASES = [(env_id, {}) for env_id in ENV_IDS] + [
+    ("vfp/Sorting-v0", {"num_boxes": 2}),
+    ("vfp/Sorting-v0", {"num_boxes": 6}),
+]
 
 
 def _rollout(env: gym.Env, seed: int, steps: int = 60) -> list[np.ndarray]:
@@ -27,16 +32,16 @@ def _rollout(env: gym.Env, seed: int, steps: int = 60) -> list[np.ndarray]:
     return out
 
 
-@pytest.mark.parametrize("env_id", ENV_IDS)
-def test_check_env(env_id):
-    env = gym.make(env_id)
+@pytest.mark.parametrize(("env_id", "kwargs"), ENV_CASES)
+def test_check_env(env_id, kwargs):
+    env = gym.make(env_id, **kwargs)
     check_env(env.unwrapped, skip_render_check=True)
     env.close()
 
 
-@pytest.mark.parametrize("env_id", ENV_IDS)
-def test_same_seed_same_trajectory(env_id):
-    a, b = gym.make(env_id), gym.make(env_id)
+@pytest.mark.parametrize(("env_id", "kwargs"), ENV_CASES)
+def test_same_seed_same_trajectory(env_id, kwargs):
+    a, b = gym.make(env_id, **kwargs), gym.make(env_id, **kwargs)
     ta, tb = _rollout(a, seed=7), _rollout(b, seed=7)
     assert len(ta) == len(tb)
     for x, y in zip(ta, tb, strict=True):

@@ -9,12 +9,17 @@ from __future__ import annotations
 import gymnasium as gym
 
 from vfp_envs.avoiding import AvoidingEnv
+from vfp_envs.pushing import PushingEnv
+from vfp_envs.sorting import SortingEnv
 
-__all__ = ["AvoidingEnv", "ENV_IDS"]
+__all__ = ["AvoidingEnv", "ENV_IDS", "PushingEnv", "SortingEnv"]
 
-#: id -> (entry point, max_episode_steps)
+#: id -> (entry point, max_episode_steps); Sorting truncates itself (its limit depends on
+#: ``num_boxes``).
 _REGISTRY = {
     "vfp/Avoiding-v0": ("vfp_envs.avoiding:AvoidingEnv", 200),
+    "vfp/Pushing-v0": ("vfp_envs.pushing:PushingEnv", 400),
+    "vfp/Sorting-v0": ("vfp_envs.sorting:SortingEnv", None),
 }
 
 for _env_id, (_entry_point, _max_steps) in _REGISTRY.items():

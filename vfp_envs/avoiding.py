@@ -8,12 +8,8 @@ import mujoco
 import numpy as np
 from gymnasium import spaces
 
-from vfp_envs.base import MujocoTaskEnv
+from vfp_envs.rod import MAX_DELTA, ROD_RADIUS, START_XY, RodTaskEnv
 
-#: Start of the rod (x, y), metres.
-START_XY = (0.525, -0.28)
-#: Rod radius, metres.
-ROD_RADIUS = 0.01
 #: Obstacles as (x, y, radius), row by row (D3IL geometry).
 OBSTACLES = (
     (0.5, -0.1, 0.03),
@@ -31,8 +27,6 @@ ROW_OBSTACLE_X = ((0.5,), (0.425, 0.575), (0.35, 0.5, 0.65))
 GAP_NAMES = (("L", "R"), ("left", "mid", "right"), ("left", "left-mid", "right-mid", "right"))
 #: The episode succeeds once the rod centre is beyond this y.
 FINISH_Y = 0.35
-#: Largest change of the desired position per step and axis, metres.
-MAX_DELTA = 0.01
 #: Desired positions are kept inside this box (x_min, x_max, y_min, y_max), metres.
 WORKSPACE = (0.2, 0.85, -0.35, 0.45)
 
@@ -63,7 +57,7 @@ MODE_NAMES = tuple(
 )
 
 
-class AvoidingEnv(MujocoTaskEnv):
+class AvoidingEnv(RodTaskEnv):
     """Drive a rod past three rows of obstacles to the finish line, in one of 24 ways.
 
     ## Description
@@ -119,6 +113,7 @@ class AvoidingEnv(MujocoTaskEnv):
 
     num_modes = NUM_MODES
     mode_names = MODE_NAMES
+    workspace = WORKSPACE
 
     def __init__(
         self,
@@ -129,11 +124,8 @@ class AvoidingEnv(MujocoTaskEnv):
     ) -> None:
         super().__init__("avoiding.xml", frame_skip, render_mode, width, height)
         self.action_space = spaces.Box(-MAX_DELTA, MAX_DELTA, shape=(2,), dtype=np.float32)
-        x_min, x_max, y_min, y_max = WORKSPACE
         # The rod tracks the desired position within a few cm even when pushed by a contact.
-        low = np.array([x_min, y_min, x_min - 0.05, y_min - 0.05], dtype=np.float32)
-        high = np.array([x_max, y_max, x_max + 0.05, y_max + 0.05], dtype=np.float32)
-        self.observation_space = spaces.Box(low, high, dtype=np.float32)
+        self.observation_space = spaces.Box(*self._rod_bounds(0.05), dtype=np.float32)
         self._desired: tuple[float, float] = START_XY
         self._crossed: list[int] = []
         self._mode = -1
@@ -155,12 +147,7 @@ class AvoidingEnv(MujocoTaskEnv):
         return self._get_obs(), self._get_info(False, False)
 
     def step(self, action: Any) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
-        a0, a1 = self._validate_action(action)
-        x_min, x_max, y_min, y_max = WORKSPACE
-        dx, dy = self._desired
-        dx = min(max(dx + min(max(a0, -MAX_DELTA), MAX_DELTA), x_min), x_max)
-        dy = min(max(dy + min(max(a1, -MAX_DELTA), MAX_DELTA), y_min), y_max)
-        self._desired = (dx, dy)
+        dx, dy = self._move_desired(action)
         qpos = self._qpos
         prev_y = qpos[1]
         self._ctrl[:] = self._desired
@@ -191,11 +178,6 @@ class AvoidingEnv(MujocoTaskEnv):
 
     def _get_info(self, success: bool, collision: bool) -> dict[str, Any]:
         return {"is_success": success, "mode": self._mode, "collision": collision}
-
-    @property
-    def rod_xy(self) -> np.ndarray:
-        """Current rod position (x, y), metres (a copy)."""
-        return self.data.qpos[:2].copy()
 
     @staticmethod
     def map_geometry() -> dict[str, Any]:

@@ -34,7 +34,8 @@ class MujocoTaskEnv(gym.Env):
     benchmark-scale rollouts are dominated by per-step Python overhead.
 
     Args:
-        asset: MJCF file name inside ``vfp_envs/assets``.
+        asset: MJCF file name inside ``vfp_envs/assets``, or a compiled ``mujoco.MjModel``
+            (tasks whose scene depends on arguments build it from an MJCF string).
         frame_skip: physics steps per env step.
         render_mode: ``None`` or ``"rgb_array"``.
         width, height: size of rendered frames in pixels.
@@ -49,7 +50,7 @@ class MujocoTaskEnv(gym.Env):
 
     def __init__(
         self,
-        asset: str,
+        asset: str | mujoco.MjModel,
         frame_skip: int,
         render_mode: str | None = None,
         width: int = 480,
@@ -61,7 +62,7 @@ class MujocoTaskEnv(gym.Env):
                 f"render_mode={render_mode!r} is not supported; expected one of "
                 f"{self.metadata['render_modes']} or None"
             )
-        self.model = load_model(asset)
+        self.model = asset if isinstance(asset, mujoco.MjModel) else load_model(asset)
         self.data = mujoco.MjData(self.model)
         # Cached views: attribute access on MjData builds a new array each time.
         self._qpos, self._ctrl = self.data.qpos, self.data.ctrl

@@ -1,0 +1,150 @@
+"""vfp/Pushing-v0 and vfp/Sorting-v0: contact-only box motion, success and mode detection on
+hand-placed states, experts' success rates and modes, bad arguments."""
+
+from __future__ import annotations
+
+import gymnasium as gym
+import numpy as np
+import pytest
+
+import demos
+import vfp_envs  # noqa: F401
+from vfp_envs.sorting import colour_sequences
+
+ZERO = np.zeros(2, np.float32)
+
+
+def _box_xy(obs: np.ndarray) -> np.ndarray:
+    return obs[4:].reshape(-1, 4)[:, :2]
+
+
+def test_boxes_move_only_by_contact():
+    env = gym.make("vfp/Pushing-v0")
+    obs, _ = env.reset(seed=0, options={"box_poses": [[0.45, -0.05, 0.0], [0.6, -0.05, 0.3]]})
+    start = _box_xy(obs).copy()
+    # the rod moves left, away from both boxes: nothing else moves
+    for _ in range(20):
+        obs, *_ = env.step(np.array([-0.01, 0.0], np.float32))
+    np.testing.assert_allclose(_box_xy(obs), start, atol=1e-4)
+    # then straight up under the red box (x 0.45): it is pushed, the green one stays
+    env.reset(seed=0, options={"box_poses": [[0.525, -0.05, 0.0], [0.7, -0.1, 0.3]]})
+    prev = _box_xy(env.unwrapped._get_obs()).copy()
+    moved, max_jump = 0.0, 0.0
+    for _ in range(40):
+        obs, *_ = env.step(np.array([0.0, 0.01], np.float32))
+        xy = _box_xy(obs)
+        max_jump = max(max_jump, float(np.linalg.norm(xy[0] - prev[0])))
+        prev = xy.copy()
+    moved = float(np.linalg.norm(xy[0] - [0.525, -0.05]))
+    assert moved > 0.05  # pushed forward by the rod
+    assert max_jump < 0.02  # no teleport: never faster than the rod can go (0.014 per step)
+    np.testing.assert_allclose(xy[1], [0.7, -0.1], atol=1e-4)
+    env.close()
+
+
+@pytest.mark.parametrize(
+    ("poses", "success", "mode"),
+    [
+        ([[0.42, 0.30, 0.0], [0.63, 0.30, 0.0]], True, 0),  # red->left placed first (closest)
+        ([[0.63, 0.26, 0.0], [0.42, 0.30, 0.0]], True, 2),  # green on left is closer: green first
+        ([[0.42, 0.30 - 0.049, 0.0], [0.5, 0.0, 0.0]], False, 0),  # just inside, other away
+        ([[0.42, 0.30 - 0.051, 0.0], [0.5, 0.0, 0.0]], False, -1),  # just outside
+    ],
+)
+def test_pushing_success_and_mode_on_hand_placed_states(poses, success, mode):
+    env = gym.make("vfp/Pushing-v0")
+    env.reset(seed=0, options={"box_poses": poses})
+    _, reward, terminated, _, info = env.step(ZERO)
+    assert info["is_success"] is success and terminated is success
+    assert reward == (1.0 if success else 0.0)
+    assert info["mode"] == mode
+    env.close()
+
+
+def test_sorting_success_and_mode_on_hand_placed_states():
+    env = gym.make("vfp/Sorting-v0", num_boxes=2)
+    # red inside its zone (just), blue just outside its zone (x 0.525 is the bound)
+    env.reset(seed=0, options={"box_poses": [[0.31, 0.3, 0.0], [0.52, 0.3, 0.0]]})
+    _, reward, terminated, _, info = env.step(ZERO)
+    assert info["placed"] == 1 and reward == 1.0 and not terminated and info["mode"] == -1
+    env.reset(seed=0, options={"box_poses": [[0.45, 0.3, 0.0], [0.6, 0.3, 0.0]]})
+    _, reward, terminated, _, info = env.step(ZERO)
+    assert terminated and info["is_success"] and reward == 2.0
+    # both placed on the same step: observation order (red first) - sequence "RB"
+    assert env.unwrapped.mode_names[info["mode"]] == "RB"
+    # a blue box in the red zone does not count
+    env.reset(seed=0, options={"box_poses": [[0.6, 0.3, 0.0], [0.45, 0.3, 0.0]]})
+    _, _, terminated, _, info = env.step(ZERO)
+    assert info["placed"] == 0 and not terminated
+    env.close()
+
+
+def test_sorting_modes_and_limits_scale_with_num_boxes():
+    for n, modes, limit in ((2, 2, 500), (4, 6, 700), (6, 20, 1200)):
+        env = gym.make("vfp/Sorting-v0", num_boxes=n)
+        u = env.unwrapped
+        assert u.num_modes == modes == len(colour_sequences(n)) == len(set(u.mode_names))
+        assert env.observation_space.shape == (4 + 4 * n,) and u.max_episode_steps == limit
+        env.close()
+    env = gym.make("vfp/Sorting-v0", num_boxes=2)
+    env.reset(seed=0)
+    steps = 0
+    for _ in range(600):
+        *_, terminated, truncated, _ = env.step(ZERO)
+        steps += 1
+        if terminated or truncated:
+            break
+    assert truncated and not terminated and steps == 500
+    env.close()
+
+
+@pytest.mark.parametrize("bad", [3, 0, 8, "4", True])
+def test_sorting_rejects_bad_num_boxes(bad):
+    with pytest.raises(ValueError, match="num_boxes=.*expected one of 2, 4, 6"):
+        gym.make("vfp/Sorting-v0", num_boxes=bad)
+
+
+def test_bad_box_poses_rejected():
+    env = gym.make("vfp/Pushing-v0")
+    with pytest.raises(ValueError, match=r"shape \(2, 3\)"):
+        env.reset(seed=0, options={"box_poses": [[0.4, 0.0, 0.0]]})
+    env.close()
+
+
+def _expert_rate(env_id, seeds, env_kwargs=None):
+    env = gym.make(env_id, **(env_kwargs or {}))
+    expert = demos.make_expert(env_id, env_kwargs)
+    ok = asked = 0
+    for s in seeds:
+        mode = s % expert.num_modes
+        ep = demos.run_expert_episode(env, expert, seed=s, mode=mode)
+        ok += ep.success
+        asked += ep.success and ep.final_mode == mode
+    env.close()
+    return ok / len(seeds), asked / max(1, ok)
+
+
+@pytest.mark.slow
+def test_pushing_expert_succeeds_in_the_asked_mode():
+    rate, mode_ok = _expert_rate("vfp/Pushing-v0", range(20))
+    assert rate >= 0.95 and mode_ok == 1.0
+
+
+@pytest.mark.slow
+def test_sorting_experts_succeed_in_the_asked_mode():
+    rate, mode_ok = _expert_rate("vfp/Sorting-v0", range(12), {"num_boxes": 4})
+    assert rate >= 0.95 and mode_ok == 1.0
+    rate, mode_ok = _expert_rate("vfp/Sorting-v0", range(6), {"num_boxes": 6})
+    assert rate >= 5 / 6 and mode_ok == 1.0
+
+
+def test_sorting_dataset_records_num_boxes(minari_root):
+    summary = demos.generate_dataset(
+        "vfp/Sorting-v0", 2, seed=0, env_kwargs={"num_boxes": 2}, progress=False
+    )
+    assert summary.dataset_id == "vfp/sorting-2/scripted-v0" and summary.kept == 2
+    env = demos.load_minari(summary.dataset_id).recover_environment()
+    assert env.unwrapped.num_boxes == 2
+    env.close()
+    ds = demos.SequenceDataset(summary.dataset_id, n_obs_steps=2, horizon=16)
+    assert ds[0]["obs"].shape == (2, 12)

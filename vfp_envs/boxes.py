@@ -1,0 +1,232 @@
+"""Box-pushing scenes shared by ``vfp/Pushing-v0`` and ``vfp/Sorting-v0``.
+
+The planar rod of Avoiding (:mod:`vfp_envs.rod`) pushes boxes of half-size 0.03 m on a table
+with real contact and friction. The scene is built from an MJCF string because the number and
+colours of the boxes depend on the task's arguments. Physics settings (measured, see
+``shared/notes/pushing-facts.md``): timestep 1 ms x 35 substeps (a 35 ms control step, as
+D3IL), position actuators kp 500 with joint damping 20 on a 0.2 kg rod (critically damped),
+box-table friction 0.4, rod-box friction 0.1 (the rod's geom has contact priority).
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import mujoco
+import numpy as np
+from gymnasium import spaces
+
+from vfp_envs.rod import ROD_RADIUS, START_XY, RodTaskEnv
+
+#: Half the edge length of every box, metres.
+BOX_HALF = 0.03
+#: Mass of a box, kg.
+BOX_MASS = 0.05
+#: Physics timestep (s) and physics steps per env step.
+TIMESTEP, FRAME_SKIP = 0.001, 35
+#: Largest distance of the desired position from the rod, per axis, metres: the desired
+#: position cannot run ahead while the rod is blocked by a box.
+LEASH = 0.03
+#: RGBA of the box colours the tasks use.
+COLOURS = {
+    "red": "0.85 0.15 0.15 1",
+    "green": "0.15 0.65 0.2 1",
+    "blue": "0.15 0.3 0.85 1",
+}
+
+_SCENE = """<mujoco model="{model}">
+  <compiler angle="radian" autolimits="true"/>
+  <option timestep="{timestep}" integrator="implicitfast"/>
+  <visual>
+    <global offwidth="640" offheight="640"/>
+    <quality shadowsize="0"/>
+  </visual>
+  <default>
+    <geom friction="0.4 0.005 0.0001"/>
+  </default>
+  <asset>
+    <texture name="grid" type="2d" builtin="checker" rgb1="0.93 0.93 0.93" rgb2="0.86 0.86 0.86"
+             width="256" height="256"/>
+    <material name="table" texture="grid" texrepeat="8 8"/>
+  </asset>
+  <worldbody>
+    <light pos="0.5 0.0 3.0" dir="0 0 -1" directional="true" castshadow="false"/>
+    <camera name="top" pos="0.525 0.05 4.0" xyaxes="1 0 0 0 1 0" fovy="11"/>
+    <geom name="table" type="plane" pos="0.5 0.05 0" size="0.45 0.45 0.01" material="table"
+          contype="1" conaffinity="1"/>
+{markers}
+    <body name="desired" mocap="true" pos="{start_x} {start_y} 0.001">
+      <geom type="cylinder" size="0.006 0.001" rgba="1 0.6 0 0.8" contype="0" conaffinity="0"/>
+    </body>
+    <body name="rod" pos="0 0 0.045">
+      <joint name="rod_x" type="slide" axis="1 0 0" damping="20"/>
+      <joint name="rod_y" type="slide" axis="0 1 0" damping="20"/>
+      <geom name="rod" type="cylinder" size="{rod_radius} 0.03" mass="0.2" rgba="0.1 0.1 0.1 1"
+            contype="2" conaffinity="2" friction="0.1 0.005 0.0001" priority="1"/>
+    </body>
+{boxes}
+  </worldbody>
+  <actuator>
+    <position name="act_x" joint="rod_x" kp="500" ctrlrange="-2 2"/>
+    <position name="act_y" joint="rod_y" kp="500" ctrlrange="-2 2"/>
+  </actuator>
+</mujoco>
+"""
+_BOX = """    <body name="{name}" pos="0.5 0 {half}">
+      <freejoint name="{name}"/>
+      <geom name="{name}" type="box" size="{half} {half} {half}" mass="{mass}" rgba="{rgba}"
+            contype="3" conaffinity="3"/>
+    </body>"""
+
+
+def marker_disc(name: str, xy: tuple[float, float], radius: float, rgba: str) -> str:
+    """MJCF of a flat, non-colliding disc drawn on the table (targets)."""
+    return (
+        f'    <geom name="{name}" type="cylinder" pos="{xy[0]} {xy[1]} 0.0005" '
+        f'size="{radius} 0.0005" rgba="{rgba}" contype="0" conaffinity="0"/>'
+    )
+
+
+def marker_rect(name: str, x: tuple[float, float], y: tuple[float, float], rgba: str) -> str:
+    """MJCF of a flat, non-colliding rectangle drawn on the table (zones)."""
+    cx, cy, hx, hy = (x[0] + x[1]) / 2, (y[0] + y[1]) / 2, (x[1] - x[0]) / 2, (y[1] - y[0]) / 2
+    return (
+        f'    <geom name="{name}" type="box" pos="{cx} {cy} 0.0005" size="{hx} {hy} 0.0005" '
+        f'rgba="{rgba}" contype="0" conaffinity="0"/>'
+    )
+
+
+def build_scene(model: str, box_colours: list[tuple[str, str]], markers: list[str]):
+    """Compile the scene: ``box_colours`` is a list of (body name, colour key)."""
+    boxes = "\n".join(
+        _BOX.format(name=name, half=BOX_HALF, mass=BOX_MASS, rgba=COLOURS[colour])
+        for name, colour in box_colours
+    )
+    xml = _SCENE.format(
+        model=model,
+        timestep=TIMESTEP,
+        markers="\n".join(markers),
+        start_x=START_XY[0],
+        start_y=START_XY[1],
+        rod_radius=ROD_RADIUS,
+        boxes=boxes,
+    )
+    return mujoco.MjModel.from_xml_string(xml)
+
+
+def yaw_from_quat(w: float, x: float, y: float, z: float) -> float:
+    """Rotation about the world z axis of a unit quaternion (w, x, y, z), radians."""
+    return math.atan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
+
+
+class BoxTaskEnv(RodTaskEnv):
+    """Base of the box-pushing tasks: the rod, ``n`` free boxes, observation and bad input.
+
+    Observation layout: ``[desired x, desired y, rod x, rod y]`` followed, per box in the
+    order of ``box_names``, by ``[x, y, sin(yaw), cos(yaw)]`` (metres; yaw about the world z
+    axis). Subclasses implement the start distribution, success and modes.
+    """
+
+    leash = LEASH
+    #: Readable name of every box, in observation order.
+    box_names: tuple[str, ...] = ()
+
+    def __init__(
+        self,
+        model: str,
+        box_colours: list[tuple[str, str]],
+        markers: list[str],
+        render_mode: str | None = None,
+        width: int = 480,
+        height: int = 480,
+    ) -> None:
+        super().__init__(
+            build_scene(model, box_colours, markers), FRAME_SKIP, render_mode, width, height
+        )
+        self.box_names = tuple(name for name, _ in box_colours)
+        self.num_boxes = len(box_colours)
+        self.action_space = spaces.Box(-0.01, 0.01, shape=(2,), dtype=np.float32)
+        low, high = self._rod_bounds(0.05)
+        n = self.num_boxes
+        # Boxes move only when pushed; 0.5 m beyond the workspace is out of practical reach.
+        x_min, x_max, y_min, y_max = self.workspace
+        box_low = np.tile(np.array([x_min - 0.5, y_min - 0.5, -1, -1], dtype=np.float32), n)
+        box_high = np.tile(np.array([x_max + 0.5, y_max + 0.5, 1, 1], dtype=np.float32), n)
+        self.observation_space = spaces.Box(
+            np.concatenate([low, box_low]), np.concatenate([high, box_high]), dtype=np.float32
+        )
+        self._desired: tuple[float, float] = START_XY
+        self._box_adr = [
+            int(self.model.jnt_qposadr[mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_JOINT, b)])
+            for b in self.box_names
+        ]
+        self._obs = np.zeros(4 + 4 * n, dtype=np.float32)
+
+    # -- state ------------------------------------------------------------------------------
+    def _given_poses(self, options: dict[str, Any] | None) -> np.ndarray | None:
+        """``options["box_poses"]`` ([n, (x, y, yaw)], metres and radians) validated, or None.
+
+        Lets users (and tests) start from a chosen context, e.g. a fixed list of start
+        contexts for the context-conditional entropy, or a hand-placed state."""
+        if not options or options.get("box_poses") is None:
+            return None
+        poses = np.asarray(options["box_poses"], dtype=np.float64)
+        if poses.shape != (self.num_boxes, 3) or not np.all(np.isfinite(poses)):
+            raise ValueError(
+                f"options['box_poses'] must be a finite array of shape ({self.num_boxes}, 3) "
+                f"- (x, y, yaw) per box in the order {self.box_names} - got shape {poses.shape}"
+            )
+        return poses
+
+    def _reset_to(self, poses: np.ndarray) -> None:
+        """Rod at the start, boxes resting on the table at ``poses`` [n, (x, y, yaw)]."""
+        self._reset_simulation()
+        qpos = self.data.qpos
+        qpos[:2] = START_XY
+        for adr, (x, y, yaw) in zip(
+            self._box_adr, np.asarray(poses, dtype=np.float64), strict=True
+        ):
+            qpos[adr : adr + 7] = (x, y, BOX_HALF, math.cos(yaw / 2), 0.0, 0.0, math.sin(yaw / 2))
+        self._desired = START_XY
+        self.data.ctrl[:] = START_XY
+        mujoco.mj_forward(self.model, self.data)
+
+    def box_poses(self) -> np.ndarray:
+        """Pose of every box, ``[n, (x, y, yaw)]`` (metres, radians; a copy)."""
+        qpos = self.data.qpos
+        out = np.empty((self.num_boxes, 3))
+        for i, adr in enumerate(self._box_adr):
+            out[i] = qpos[adr], qpos[adr + 1], yaw_from_quat(*qpos[adr + 3 : adr + 7])
+        return out
+
+    def _advance(self, action: Any) -> np.ndarray:
+        """Move the desired position, simulate one env step; the box poses after it."""
+        self._ctrl[:] = self._move_desired(action)
+        warnings_before = int(self.data.warning[mujoco.mjtWarning.mjWARN_BADQACC].number)
+        self._simulate()
+        if self.data.warning[mujoco.mjtWarning.mjWARN_BADQACC].number != warnings_before:
+            raise RuntimeError(
+                f"{type(self).__name__}: MuJoCo became unstable (bad qacc) at time "
+                f"{self.data.time:.3f}s; reset the env"
+            )
+        return self.box_poses()
+
+    def _get_obs(self, poses: np.ndarray | None = None) -> np.ndarray:
+        poses = self.box_poses() if poses is None else poses
+        obs = self._obs
+        obs[:2] = self._desired
+        obs[2:4] = self._qpos[:2]
+        obs[4::4], obs[5::4] = poses[:, 0], poses[:, 1]
+        obs[6::4], obs[7::4] = np.sin(poses[:, 2]), np.cos(poses[:, 2])
+        return obs.copy()
+
+    def render(self) -> np.ndarray | None:
+        """Top-down ``rgb_array`` frame: boxes, targets, rod (black), desired position (orange)."""
+        self.data.mocap_pos[0, :2] = self._desired
+        return super().render()
+
+    @staticmethod
+    def box_xy_slices(num_boxes: int) -> list[tuple[int, int]]:
+        """Observation slices holding each box's (x, y)."""
+        return [(4 + 4 * i, 6 + 4 * i) for i in range(num_boxes)]

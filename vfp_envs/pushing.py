@@ -1,0 +1,147 @@
+"""``vfp/Pushing-v0``: D3IL-style pushing of two boxes onto two targets, 4 behaviour modes."""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+
+from vfp_envs.boxes import BoxTaskEnv, marker_disc
+
+#: Target centres (x, y), metres (D3IL).
+TARGETS = ((0.42, 0.30), (0.63, 0.30))
+#: A box is on a target when its centre is closer than this, metres.
+TARGET_RADIUS = 0.05
+#: Start ranges (x_min, x_max), (y_min, y_max) of the red and the green box; yaw in +-90 deg.
+RED_START = ((0.4, 0.5), (-0.15, 0.0))
+GREEN_START = ((0.55, 0.65), (-0.15, 0.0))
+BOXES = ("red", "green")
+TARGET_NAMES = ("left", "right")
+NUM_MODES = 4
+MODE_NAMES = tuple(f"{b} first->{t}" for b in BOXES for t in TARGET_NAMES)
+
+
+def pushing_mode(box: int, target: int) -> int:
+    """Mode id from (box placed first: 0 red / 1 green, its target: 0 left / 1 right)."""
+    return 2 * box + target
+
+
+class PushingEnv(BoxTaskEnv):
+    """Push a red and a green box onto two targets, in either assignment and either order.
+
+    ## Description
+    The planar rod of ``vfp/Avoiding-v0`` (radius 0.01 m, position-controlled in x-y) pushes two
+    boxes (half-size 0.03 m, 0.05 kg, real contact and friction) across a table onto the
+    targets (0.42, 0.30) and (0.63, 0.30). Start: rod at (0.525, -0.28); red box x in
+    [0.4, 0.5], green box x in [0.55, 0.65], both y in [-0.15, 0], yaw in [-90, 90] deg, drawn
+    from ``np_random``.
+
+    ## Action space
+    `Box(-0.01, 0.01, (2,), float32)`: change of the desired rod position per step.
+
+    | index | action          | unit | range         |
+    |-------|-----------------|------|---------------|
+    | 0     | delta desired x | m    | [-0.01, 0.01] |
+    | 1     | delta desired y | m    | [-0.01, 0.01] |
+
+    Values outside the range are clipped; the desired position is kept inside the workspace
+    x in [0.2, 0.85], y in [-0.35, 0.45] and within 0.03 m (per axis) of the rod. A wrong shape
+    or a NaN/inf raises ``ValueError`` and leaves the simulator untouched.
+
+    ## Observation space
+    `Box((12,), float32)`:
+
+    | index | observation          | unit |
+    |-------|----------------------|------|
+    | 0, 1  | desired x, y         | m    |
+    | 2, 3  | rod x, y             | m    |
+    | 4, 5  | red box x, y         | m    |
+    | 6, 7  | red box sin, cos yaw | -    |
+    | 8, 9  | green box x, y       | m    |
+    | 10, 11| green box sin, cos yaw | -  |
+
+    ## Rewards and success
+    Reward is 1.0 on the step that succeeds, 0 otherwise. The episode terminates with
+    ``info["is_success"] = True`` when both box centres are within 0.05 m of the two targets,
+    in either assignment. Registered with ``max_episode_steps=400`` (D3IL's limit; the scripted
+    expert needs at most ~230). A simulator instability raises ``RuntimeError``.
+
+    ## Modes
+    ``info["mode"]`` is -1 until the first box comes within 0.05 m of a target, then
+    ``2 * box + target``: box 0 red / 1 green, target 0 left (0.42, 0.30) / 1 right
+    (0.63, 0.30). ``mode_names[i]`` reads e.g. ``"green first->left"``.
+    ``info["boxes_on_target"]`` is the number of targets holding a box.
+
+    ## Reset options
+    ``reset(options={"box_poses": [[x, y, yaw], [x, y, yaw]]})`` starts the red and green box
+    at the given poses (metres, radians) instead of random ones.
+
+    ## Arguments
+    - ``render_mode``: ``None`` or ``"rgb_array"`` (top-down camera, created lazily).
+    - ``width``, ``height``: frame size in pixels (default 480 x 480).
+
+    ## Version history
+    - v0: initial release.
+    """
+
+    num_modes = NUM_MODES
+    mode_names = MODE_NAMES
+
+    def __init__(self, render_mode: str | None = None, width: int = 480, height: int = 480) -> None:
+        markers = [
+            marker_disc(f"target_{name}", xy, TARGET_RADIUS, "0.55 0.55 0.55 0.45")
+            for name, xy in zip(TARGET_NAMES, TARGETS, strict=True)
+        ]
+        super().__init__(
+            "vfp_pushing", [("red", "red"), ("green", "green")], markers, render_mode, width, height
+        )
+        self._targets = np.asarray(TARGETS)
+        self._mode = -1
+
+    def reset(
+        self, *, seed: int | None = None, options: dict[str, Any] | None = None
+    ) -> tuple[np.ndarray, dict[str, Any]]:
+        super().reset(seed=seed)
+        rng = self.np_random
+        poses = [
+            (rng.uniform(*xr), rng.uniform(*yr), np.deg2rad(rng.uniform(-90.0, 90.0)))
+            for xr, yr in (RED_START, GREEN_START)
+        ]
+        given = self._given_poses(options)
+        self._reset_to(np.asarray(poses) if given is None else given)
+        self._mode = -1
+        poses = self.box_poses()
+        return self._get_obs(poses), self._info(poses)[0]
+
+    def step(self, action: Any) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
+        poses = self._advance(action)
+        info, success = self._info(poses)
+        return self._get_obs(poses), 1.0 if success else 0.0, success, False, info
+
+    def _info(self, poses: np.ndarray) -> tuple[dict[str, Any], bool]:
+        # dist[b, t]: box b to target t
+        dist = np.linalg.norm(poses[:, None, :2] - self._targets[None], axis=-1)
+        on = dist < TARGET_RADIUS
+        if self._mode < 0 and on.any():
+            box, target = np.unravel_index(np.argmin(np.where(on, dist, np.inf)), dist.shape)
+            self._mode = pushing_mode(int(box), int(target))
+        success = bool((on[0, 0] and on[1, 1]) or (on[0, 1] and on[1, 0]))
+        info = {
+            "is_success": success,
+            "mode": self._mode,
+            "boxes_on_target": int(on.any(axis=0).sum()),
+        }
+        return info, success
+
+    @staticmethod
+    def map_geometry() -> dict[str, Any]:
+        """The task's 2-D map for plots: target circles, start, bounds, rod xy slice."""
+        return {
+            "targets": [(x, y, TARGET_RADIUS) for x, y in TARGETS],
+            "start": (0.525, -0.28),
+            "xlim": (0.25, 0.8),
+            "ylim": (-0.32, 0.42),
+            "xy_slice": (2, 4),
+            "box_slices": BoxTaskEnv.box_xy_slices(2),
+            "box_colours": ["tab:red", "tab:green"],
+        }

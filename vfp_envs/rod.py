@@ -1,0 +1,59 @@
+"""The planar rod end-effector shared by the D3IL-style tasks (Avoiding, Pushing, Sorting).
+
+A rod slides on x/y joints (``qpos[0:2]``); two position actuators make it track a *desired*
+position, and the agent's action moves the desired position by at most ``MAX_DELTA`` per axis
+and step (D3IL's action). The desired position is kept inside the task's workspace and, for
+contact-rich tasks, within a leash of the actual rod so it cannot run far ahead while the rod
+is blocked by an object.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from vfp_envs.base import MujocoTaskEnv
+
+#: Largest change of the desired position per step and axis, metres.
+MAX_DELTA = 0.01
+#: Start of the rod (x, y), metres (D3IL).
+START_XY = (0.525, -0.28)
+#: Rod radius, metres.
+ROD_RADIUS = 0.01
+
+
+class RodTaskEnv(MujocoTaskEnv):
+    """Base of the tasks driven by the planar rod: moves the desired position by an action.
+
+    Subclasses set ``workspace`` (x_min, x_max, y_min, y_max) and optionally ``leash`` (largest
+    per-axis distance of the desired position from the rod, metres; ``None``: unlimited).
+    """
+
+    workspace: tuple[float, float, float, float] = (0.2, 0.85, -0.35, 0.45)
+    leash: float | None = None
+
+    def _move_desired(self, action: object) -> tuple[float, float]:
+        """Validate ``action`` (``ValueError``, state untouched), clip it to ``MAX_DELTA``,
+        move the desired position, clamp it to the workspace (and leash) and return it."""
+        a0, a1 = self._validate_action(action)
+        x_min, x_max, y_min, y_max = self.workspace
+        dx, dy = self._desired
+        dx = min(max(dx + min(max(a0, -MAX_DELTA), MAX_DELTA), x_min), x_max)
+        dy = min(max(dy + min(max(a1, -MAX_DELTA), MAX_DELTA), y_min), y_max)
+        if self.leash is not None:
+            rx, ry = self._qpos[0], self._qpos[1]
+            dx = min(max(dx, rx - self.leash), rx + self.leash)
+            dy = min(max(dy, ry - self.leash), ry + self.leash)
+        self._desired = (dx, dy)
+        return self._desired
+
+    def _rod_bounds(self, margin: float) -> tuple[np.ndarray, np.ndarray]:
+        """Observation bounds of [desired xy, rod xy]: the workspace, and ``margin`` beyond it."""
+        x_min, x_max, y_min, y_max = self.workspace
+        low = [x_min, y_min, x_min - margin, y_min - margin]
+        high = [x_max, y_max, x_max + margin, y_max + margin]
+        return np.array(low, dtype=np.float32), np.array(high, dtype=np.float32)
+
+    @property
+    def rod_xy(self) -> np.ndarray:
+        """Current rod position (x, y), metres (a copy)."""
+        return self.data.qpos[:2].copy()
