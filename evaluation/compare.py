@@ -138,15 +138,21 @@ def train_policy(
 
 
 def format_table(results: dict[str, EvalResult]) -> str:
-    """The paper-style markdown table (Tables II/III): method, NFE, success, entropy, speed."""
+    """The paper-style markdown table (Tables II/III): method, NFE, success, entropy, speed;
+    with a context-conditional entropy column when the rollouts repeated start contexts."""
+    conditional = any(r.entropy_conditional is not None for r in results.values())
+    extra = " cond. entropy |" if conditional else ""
     lines = [
-        "| policy | NFE | success | entropy | modes | latency ms (p95) | active params |",
-        "|---|---|---|---|---|---|---|",
+        f"| policy | NFE | success | entropy |{extra} modes | latency ms (p95) | active params |",
+        "|---|---|---|---|" + ("---|" if conditional else "") + "---|---|---|",
     ]
     for key, r in results.items():
         std = f" ± {r.success_std:.2f}" if r.success_std is not None else ""
         ent_std = f" ± {r.entropy_std:.2f}" if r.entropy_std is not None else ""
         ent = "n/a" if r.entropy is None else f"{r.entropy:.2f}{ent_std}"
+        if conditional:
+            c = r.entropy_conditional
+            ent += " | n/a" if c is None else f" | {c:.2f}"
         nfe = (
             "-"
             if r.nfe is None

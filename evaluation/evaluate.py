@@ -79,6 +79,8 @@ class EvalResult:
 
     def summary(self) -> str:
         ent = "n/a" if self.entropy is None else f"{self.entropy:.3f}"
+        if self.entropy_conditional is not None:
+            ent += f" (context-conditional {self.entropy_conditional:.3f})"
         lat = "n/a" if self.latency_ms_median is None else f"{self.latency_ms_median:.2f} ms"
         std = "" if self.success_std is None else f" +- {self.success_std:.3f}"
         present = sum(1 for c in self.mode_counts if c > 0)

@@ -3,8 +3,9 @@
 The planar rod of Avoiding (:mod:`vfp_envs.rod`) pushes boxes of half-size 0.03 m on a table
 with real contact and friction. The scene is built from an MJCF string because the number and
 colours of the boxes depend on the task's arguments. Physics settings (measured, see
-``shared/notes/pushing-facts.md``): timestep 1 ms x 35 substeps (a 35 ms control step, as
-D3IL), position actuators kp 500 with joint damping 20 on a 0.2 kg rod (critically damped),
+``shared/notes/pushing-facts.md``): timestep 3.5 ms x 10 substeps (a 35 ms control step, as
+D3IL's 1 ms x 35; measured here 3.4x faster per env step than 1 ms x 35 with the same expert
+success), position actuators kp 500 with joint damping 20 on a 0.2 kg rod (critically damped),
 box-table friction 0.4, rod-box friction 0.1 (the rod's geom has contact priority).
 """
 
@@ -24,7 +25,7 @@ BOX_HALF = 0.03
 #: Mass of a box, kg.
 BOX_MASS = 0.05
 #: Physics timestep (s) and physics steps per env step.
-TIMESTEP, FRAME_SKIP = 0.001, 35
+TIMESTEP, FRAME_SKIP = 0.0035, 10
 #: Largest distance of the desired position from the rod, per axis, metres: the desired
 #: position cannot run ahead while the rod is blocked by a box.
 LEASH = 0.03

@@ -139,8 +139,8 @@ class PushingEnv(BoxTaskEnv):
         return {
             "targets": [(x, y, TARGET_RADIUS) for x, y in TARGETS],
             "start": (0.525, -0.28),
-            "xlim": (0.25, 0.8),
-            "ylim": (-0.32, 0.42),
+            "xlim": (0.2, 0.85),
+            "ylim": (-0.32, 0.45),
             "xy_slice": (2, 4),
             "box_slices": BoxTaskEnv.box_xy_slices(2),
             "box_colours": ["tab:red", "tab:green"],

@@ -175,7 +175,7 @@ class SortingEnv(BoxTaskEnv):
         return {
             "zones": [(RED_ZONE, "tab:red"), (BLUE_ZONE, "tab:blue")],
             "start": (0.525, -0.28),
-            "xlim": (0.25, 0.8),
+            "xlim": (0.2, 0.85),
             "ylim": (-0.32, 0.45),
             "xy_slice": (2, 4),
             "box_slices": BoxTaskEnv.box_xy_slices(self.num_boxes),

@@ -3,16 +3,19 @@
 The controller pushes one box at a time to a goal point, seeing only observations:
 
 1. **Box path**: from the box to its goal, planned (A* on a 1 cm grid, shortcut by line of
-   sight) so the box keeps ``BOX_CLEARANCE`` from the other boxes - a box shoved into another
-   is the main hazard of these tasks.
+   sight) so the box keeps ``BOX_CLEARANCES`` from the other boxes - a box shoved into another
+   is the main hazard of these tasks - and ``BOX_MARGIN`` inside the workspace (a box pushed
+   against the edge can never be reached from behind again).
 2. **Approach**: the rod goes around the boxes (``ROD_CLEARANCE`` from every box centre) to a
    park point ``PARK_BEHIND`` behind the box on the line from the box's next waypoint through
    it, replanning every ``REPLAN_EVERY`` steps.
 3. **Push**: the rod moves along d (box -> its waypoint) at ``PUSH_SPEED``, correcting
    sideways toward the box's centre line plus an offset toward the side the box drifts to
    (proportional to its sideways velocity, capped at ``DRIFT_CAP``). It re-approaches when it
-   ends up nearly level with the box or off the push line, and stops ``GOAL_TOLERANCE`` from
-   the goal (a box slides < 1 cm after the rod stops), then backs off.
+   ends up nearly level with the box, off the push line, or pushing more than
+   ``ANGLE_LIMIT`` off the push direction, and stops ``GOAL_TOLERANCE`` from the goal (a box
+   slides < 1 cm after the rod stops), then backs off. A push still unfinished after
+   ``MAX_PUSH_STEPS`` is given up.
 
 The task experts choose the order (and targets) from the mode; after the planned pushes a
 final pass re-pushes any box that drifted more than ``RECHECK`` from its goal.
@@ -35,11 +38,16 @@ from vfp_envs.sorting import colour_sequences
 
 #: Planning grid: workspace bounds (x_min, x_max, y_min, y_max) and cell size, metres.
 GRID_BOUNDS, GRID_CELL = (0.2, 0.85, -0.35, 0.45), 0.01
+#: Box paths stay this far inside the workspace, so the park point behind a box (0.075 m)
+#: is always reachable by the rod: a box pushed to the edge can never be pushed back.
+BOX_MARGIN = 0.09
 #: Rod centre keeps this distance from every box centre while travelling (box half-diagonal
 #: 0.042 + rod radius 0.01 + margin 0.01).
 ROD_CLEARANCE = 0.062
-#: A pushed box's path keeps this distance from the other boxes' centres.
-BOX_CLEARANCE = 0.11
+#: A pushed box's path keeps this distance from the other boxes' centres (0.11 m; in a
+#: crowded start with no such path, the next smaller one: 0.085 m is the two boxes'
+#: half-diagonals, the least that never touches).
+BOX_CLEARANCES = (0.11, 0.095, 0.085)
 #: Park point: this far behind the box centre, on the push line; pushing starts within
 #: ``PARK_TOLERANCE`` of it.
 PARK_BEHIND, PARK_TOLERANCE = 0.075, 0.012
@@ -50,17 +58,23 @@ TRAVEL_SPEED, PUSH_SPEED = 0.009, 0.006
 #: The desired position leads the rod by this many steps of motion: one step ahead plus the
 #: servo's lag (damping / kp = 0.04 s, about 1.1 control steps of 35 ms).
 LEAD = 2.2
-#: Lookahead of the box's waypoint along its path, metres.
-BOX_LOOKAHEAD = 0.06
+#: Lookahead of the box's waypoint along its path, metres; the path is replanned when the box
+#: is farther than ``PATH_DEVIATION`` from it (or it is blocked).
+BOX_LOOKAHEAD, PATH_DEVIATION = 0.06, 0.04
 #: Sideways correction: gain on the box's lateral offset (per step) and on its sideways
 #: velocity (steps of lead), and the cap of the drift offset, metres.
 LATERAL_GAIN, DRIFT_LEAD, DRIFT_CAP = 0.35, 6.0, 0.015
 #: Re-approach when the rod is within this of level with the box centre (along the push) or
 #: farther than this off the push line, metres.
 LEVEL_LIMIT, OFFLINE_LIMIT = 0.03, 0.03
+#: ... or when the rod -> box direction is more than this off the push direction, degrees
+#: (pushing on regardless drives the box sideways, off its path).
+ANGLE_LIMIT = 30.0
 #: A push ends when the box centre is this close to its goal; the final pass re-pushes boxes
 #: farther than ``RECHECK`` from their goal.
 GOAL_TOLERANCE, RECHECK = 0.015, 0.03
+#: A push that has not finished after this many steps is given up (the final pass retries).
+MAX_PUSH_STEPS = 300
 #: After a push the rod backs off this far before travelling on.
 BACK_OFF = 0.04
 #: Per-episode noise: goal jitter (m) and speed factor range.
@@ -91,9 +105,12 @@ class GridPlanner:
         closest = a + np.clip(t, 0.0, 1.0)[:, None] * ab
         return bool(np.all(np.linalg.norm(circles[:, :2] - closest, axis=1) >= circles[:, 2]))
 
-    def plan(self, start: np.ndarray, goal: np.ndarray, circles: np.ndarray) -> np.ndarray:
+    def plan(
+        self, start: np.ndarray, goal: np.ndarray, circles: np.ndarray, fallback: bool = True
+    ) -> np.ndarray | None:
         """Waypoints from ``start`` to ``goal`` avoiding ``circles``; circles that contain the
-        start or goal are shrunk to exclude them. Falls back to the straight line."""
+        start or goal are shrunk to exclude them. Without a path: the straight line, or None
+        when ``fallback`` is False."""
         circles = np.asarray(circles, dtype=np.float64).reshape(-1, 3).copy()
         for p in (start, goal):
             if len(circles):
@@ -107,7 +124,7 @@ class GridPlanner:
         free[s], free[g] = True, True
         cells = self._astar(free, s, g)
         if cells is None:
-            return np.array([start, goal])
+            return np.array([start, goal]) if fallback else None
         path = [start] + [self.points[c] for c in cells[1:-1]] + [goal]
         return self._shortcut(np.asarray(path), circles)
 
@@ -156,9 +173,24 @@ class GridPlanner:
         return np.asarray(out)
 
 
+def _nearest_on_path(path: np.ndarray, p: np.ndarray) -> tuple[int, float]:
+    """(segment index, fraction along it) of the point of polyline ``path`` nearest ``p``."""
+    a, b = path[:-1], path[1:]
+    ab = b - a
+    t = np.clip(np.einsum("ij,ij->i", p - a, ab) / np.maximum((ab * ab).sum(1), 1e-12), 0, 1)
+    d = np.linalg.norm(a + t[:, None] * ab - p, axis=1)
+    i = int(np.argmin(d))
+    return i, float(t[i])
+
+
+def _point_on(path: np.ndarray, seg: int, t: float) -> np.ndarray:
+    return path[seg] + t * (path[seg + 1] - path[seg])
+
+
 def _along(path: np.ndarray, start: np.ndarray, distance: float) -> np.ndarray:
-    """The point ``distance`` along polyline ``path`` (which begins near ``start``)."""
-    pts = np.vstack([start, path[1:]])
+    """The point ``distance`` along polyline ``path`` from its point nearest ``start``."""
+    seg, _ = _nearest_on_path(path, start)
+    pts = np.vstack([start, path[seg + 1 :]])
     for a, b in zip(pts[:-1], pts[1:], strict=True):
         seg = float(np.linalg.norm(b - a))
         if seg >= distance:
@@ -172,6 +204,9 @@ class BoxPusher:
 
     def __init__(self, planner: GridPlanner, num_boxes: int, speed: float = 1.0) -> None:
         self.planner = planner
+        x0, x1, y0, y1 = GRID_BOUNDS
+        m = BOX_MARGIN
+        self.box_planner = GridPlanner((x0 + m, x1 - m, y0 + m, y1 - m))
         self.num_boxes = num_boxes
         self.speed = speed
         self.index = -1
@@ -185,23 +220,50 @@ class BoxPusher:
         self.prev_box: np.ndarray | None = None
         self.back_off_steps = 0
         self.box_path: np.ndarray | None = None
-        self.box_path_age = 0
+        self.box_clearance = BOX_CLEARANCES[0]
+        self.steps = 0
 
     @staticmethod
     def boxes(obs: np.ndarray) -> np.ndarray:
         return np.asarray(obs[4:], dtype=np.float64).reshape(-1, 4)[:, :2]
 
     def _waypoint(self, boxes: np.ndarray) -> np.ndarray:
-        """The box's next waypoint on its path to the goal (replanned every few steps)."""
+        """The box's next waypoint on its path to the goal. The path is kept while the box
+        stays near it and it stays clear of the other boxes (replanning at every step lets
+        the route flip between the two sides of a box, and the push with it). Crowded starts
+        may leave no path at the full clearance: smaller ones are tried before the straight
+        line."""
         box = boxes[self.index]
-        self.box_path_age += 1
-        if self.box_path is None or self.box_path_age >= REPLAN_EVERY:
-            others = np.delete(boxes, self.index, axis=0)
-            circles = np.column_stack([others, np.full(len(others), BOX_CLEARANCE)])
-            self.box_path, self.box_path_age = self.planner.plan(box, self.goal, circles), 0
-        if len(self.box_path) <= 2:
+        others = np.delete(boxes, self.index, axis=0)
+        path = self.box_path
+        if path is not None:
+            circles = np.column_stack([others, np.full(len(others), self.box_clearance)])
+            if not self._path_holds(path, box, circles):
+                path = None
+        if path is None:
+            for clearance in BOX_CLEARANCES:
+                circles = np.column_stack([others, np.full(len(others), clearance)])
+                path = self.box_planner.plan(box, self.goal, circles, fallback=False)
+                if path is not None:
+                    break
+            if path is None:
+                path = np.array([box, self.goal])
+            self.box_path, self.box_clearance = path, clearance
+        if len(path) <= 2:
             return self.goal
-        return _along(self.box_path, box, BOX_LOOKAHEAD)
+        return _along(path, box, BOX_LOOKAHEAD)
+
+    def _path_holds(self, path: np.ndarray, box: np.ndarray, circles: np.ndarray) -> bool:
+        seg, t = _nearest_on_path(path, box)
+        if float(np.linalg.norm(_point_on(path, seg, t) - box)) > PATH_DEVIATION:
+            return False
+        shrunk = circles.copy()
+        d = np.linalg.norm(shrunk[:, :2] - box, axis=1)
+        shrunk[:, 2] = np.minimum(shrunk[:, 2], d - 1e-3)  # the box may start inside one
+        rest = np.vstack([box, path[seg + 1 :]])
+        return all(
+            GridPlanner.clear(a, b, shrunk) for a, b in zip(rest[:-1], rest[1:], strict=True)
+        )
 
     def act(self, obs: np.ndarray) -> np.ndarray | None:
         desired = np.asarray(obs[:2], dtype=np.float64)
@@ -210,6 +272,9 @@ class BoxPusher:
         box = boxes[self.index]
         velocity = np.zeros(2) if self.prev_box is None else box - self.prev_box
         self.prev_box = box.copy()
+        self.steps += 1
+        if self.steps > MAX_PUSH_STEPS and self.phase != "back_off":
+            return None  # stuck: give up on this push; the final pass comes back to it
         if self.phase == "back_off":
             self.back_off_steps -= 1
             if self.back_off_steps <= 0:
@@ -226,7 +291,8 @@ class BoxPusher:
             rel = box - rod
             n = np.array([-d[1], d[0]])
             along, lateral = float(rel @ d), float(rel @ n)
-            if along < LEVEL_LIMIT or abs(lateral) > OFFLINE_LIMIT:
+            misaligned = abs(lateral) > along * math.tan(math.radians(ANGLE_LIMIT))
+            if along < LEVEL_LIMIT or abs(lateral) > OFFLINE_LIMIT or misaligned:
                 self.phase, self.route = "approach", None
             else:
                 drift = float(np.clip(DRIFT_LEAD * (velocity @ n), -DRIFT_CAP, DRIFT_CAP))
@@ -335,7 +401,8 @@ SORT_SLOTS = {
 
 class SortingExpert(_SequentialPushExpert):
     """Sorts the boxes in the colour order of its mode (``colour_sequences(num_boxes)``): each
-    step pushes the nearest unsorted box of that colour to the next free slot of its zone."""
+    step pushes the unsorted box of that colour farthest forward (largest y: nothing stands
+    between it and the zones) to the next free slot of its zone."""
 
     env_id = "vfp/Sorting-v0"
 
@@ -360,11 +427,9 @@ class SortingExpert(_SequentialPushExpert):
         boxes = np.asarray(obs[4:], dtype=np.float64).reshape(-1, 4)[:, :2]
         remaining = {0: list(range(half)), 1: list(range(half, n))}
         slots = {c: list(SORT_SLOTS[half][c]) for c in (0, 1)}
-        pos = np.asarray(obs[2:4], dtype=np.float64)
         plan = []
         for colour in self.sequences[self.mode]:
-            index = min(remaining[colour], key=lambda i: np.linalg.norm(boxes[i] - pos))
+            index = max(remaining[colour], key=lambda i: boxes[i, 1])
             remaining[colour].remove(index)
             plan.append((index, slots[colour].pop(0)))
-            pos = boxes[index]
         self._start_plan(obs, rng, plan)

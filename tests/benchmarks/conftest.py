@@ -8,6 +8,7 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 
 _MEDIANS: dict[str, float] = {}
 _RATIOS: list[tuple[str, str, str, float | None]] = []
+_RATES: list[tuple[str, str, float, float | None]] = []
 
 
 def record(benchmark, key: str) -> None:
@@ -22,8 +23,17 @@ def ratio(name: str, numerator: str, denominator: str, target: float | None = No
     _RATIOS.append((name, numerator, denominator, target))
 
 
+def rate(name: str, key: str, per_call: float, target: float | None = None) -> None:
+    """Print ``per_call / median`` of ``key`` (e.g. env steps per second) at the end."""
+    _RATES.append((name, key, per_call, target))
+
+
 def pytest_terminal_summary(terminalreporter):
     lines = []
+    for name, key, per_call, target in _RATES:
+        if key in _MEDIANS:
+            goal = f" (target >= {target:g})" if target is not None else ""
+            lines.append(f"  {name}: {per_call / _MEDIANS[key]:.0f}{goal}")
     for name, num, den, target in _RATIOS:
         if num in _MEDIANS and den in _MEDIANS:
             value = _MEDIANS[num] / _MEDIANS[den]

@@ -9,9 +9,11 @@ import pytest
 
 import demos
 import vfp_envs
-from tests.benchmarks.conftest import ratio, record
+from tests.benchmarks.conftest import rate, ratio, record
 
 STEPS = 2000
+#: Env steps/s targets per core (issues): the box tasks must stay fast enough for evaluation.
+STEP_TARGETS = {"vfp/Pushing-v0": 2000, "vfp/Sorting-v0": 2000}
 
 
 def _actions(space: gym.spaces.Box) -> np.ndarray:
@@ -54,6 +56,7 @@ def test_env_step_random_actions(benchmark, env_id):
     benchmark.extra_info["steps_per_call"] = STEPS
     benchmark(run)
     record(benchmark, f"env:{env_id}")
+    rate(f"{env_id} env steps/s (one core)", f"env:{env_id}", STEPS, STEP_TARGETS.get(env_id))
     # env speed as a fraction of the raw loop = raw time / env time (target >= 0.5)
     ratio(
         f"{env_id} env steps/s as a fraction of the raw loop", f"raw:{env_id}", f"env:{env_id}", 0.5
@@ -73,5 +76,7 @@ def test_scripted_demo_episodes(benchmark, env_id):
             demos.run_expert_episode(env, expert, seed=next(seeds))
 
     benchmark.extra_info["episodes_per_call"] = 20
-    benchmark(run)
+    benchmark.pedantic(run, rounds=3, iterations=1)
+    record(benchmark, f"demos:{env_id}")
+    rate(f"{env_id} scripted demo episodes/min (one process)", f"demos:{env_id}", 20 * 60)
     env.close()
