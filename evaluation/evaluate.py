@@ -307,8 +307,9 @@ def _evaluate_one(
     entropy = entropy_c = None
     if num_modes >= 2:
         entropy = behaviour_entropy(success_modes, num_modes)
-        contexts = [r["context"] for r, s in zip(rollouts, successes, strict=True) if s]
-        entropy_c = conditional_behaviour_entropy(success_modes, contexts, num_modes)
+        if rollouts_per_context > 1:  # one rollout per context: conditional entropy is 0
+            contexts = [r["context"] for r, s in zip(rollouts, successes, strict=True) if s]
+            entropy_c = conditional_behaviour_entropy(success_modes, contexts, num_modes)
     lat_med = lat_p95 = None
     if policy_obj is not None:
         lat_med, lat_p95 = measure_latency(policy_obj, rollouts[0]["obs"][0])
