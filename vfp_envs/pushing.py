@@ -7,6 +7,7 @@ from typing import Any
 import numpy as np
 
 from vfp_envs.boxes import BoxTaskEnv, marker_disc
+from vfp_envs.rod import START_XY
 
 #: Target centres (x, y), metres (D3IL).
 TARGETS = ((0.42, 0.30), (0.63, 0.30))
@@ -138,7 +139,7 @@ class PushingEnv(BoxTaskEnv):
         """The task's 2-D map for plots: target circles, start, bounds, rod xy slice."""
         return {
             "targets": [(x, y, TARGET_RADIUS) for x, y in TARGETS],
-            "start": (0.525, -0.28),
+            "start": START_XY,
             "xlim": (0.2, 0.85),
             "ylim": (-0.32, 0.45),
             "xy_slice": (2, 4),

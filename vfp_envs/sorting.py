@@ -9,6 +9,7 @@ from typing import Any
 import numpy as np
 
 from vfp_envs.boxes import BoxTaskEnv, marker_rect
+from vfp_envs.rod import START_XY
 
 #: Colour zones (x range, y range), metres (D3IL): a box is sorted when its centre is inside
 #: the zone of its colour.
@@ -36,6 +37,11 @@ def colour_sequences(num_boxes: int) -> tuple[tuple[int, ...], ...]:
     each colour, can be placed, sorted; the index of a sequence is its mode id."""
     half = num_boxes // 2
     return tuple(sorted(set(itertools.permutations((0,) * half + (1,) * half))))
+
+
+def sequence_names(num_boxes: int) -> tuple[str, ...]:
+    """Readable mode names, e.g. ``"RBBR"``, in the order of :func:`colour_sequences`."""
+    return tuple("".join("RB"[c] for c in seq) for seq in colour_sequences(num_boxes))
 
 
 def in_zone(xy: np.ndarray, colour: Any) -> np.ndarray:
@@ -123,7 +129,7 @@ class SortingEnv(BoxTaskEnv):
         self.colours = np.array([0] * half + [1] * half)
         self.sequences = colour_sequences(num_boxes)
         self.num_modes = len(self.sequences)
-        self.mode_names = tuple("".join("RB"[c] for c in seq) for seq in self.sequences)
+        self.mode_names = sequence_names(num_boxes)
         self.max_episode_steps = MAX_STEPS[num_boxes]
         self._placed_boxes: list[int] = []
         self._steps = 0
@@ -174,7 +180,7 @@ class SortingEnv(BoxTaskEnv):
         """The task's 2-D map for plots: zones, start, bounds, rod and box xy slices."""
         return {
             "zones": [(RED_ZONE, "tab:red"), (BLUE_ZONE, "tab:blue")],
-            "start": (0.525, -0.28),
+            "start": START_XY,
             "xlim": (0.2, 0.85),
             "ylim": (-0.32, 0.45),
             "xy_slice": (2, 4),

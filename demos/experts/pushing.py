@@ -34,7 +34,7 @@ from vfp_envs.pushing import MODE_NAMES as PUSHING_MODE_NAMES
 from vfp_envs.pushing import NUM_MODES as PUSHING_MODES
 from vfp_envs.pushing import TARGETS
 from vfp_envs.rod import MAX_DELTA
-from vfp_envs.sorting import colour_sequences
+from vfp_envs.sorting import colour_sequences, sequence_names
 
 #: Planning grid: workspace bounds (x_min, x_max, y_min, y_max) and cell size, metres.
 GRID_BOUNDS, GRID_CELL = (0.2, 0.85, -0.35, 0.45), 0.01
@@ -202,12 +202,11 @@ def _along(path: np.ndarray, start: np.ndarray, distance: float) -> np.ndarray:
 class BoxPusher:
     """Pushes box ``index`` of a box task to ``goal``; ``act`` returns None once it is there."""
 
-    def __init__(self, planner: GridPlanner, num_boxes: int, speed: float = 1.0) -> None:
+    def __init__(self, planner: GridPlanner, speed: float = 1.0) -> None:
         self.planner = planner
         x0, x1, y0, y1 = GRID_BOUNDS
         m = BOX_MARGIN
         self.box_planner = GridPlanner((x0 + m, x1 - m, y0 + m, y1 - m))
-        self.num_boxes = num_boxes
         self.speed = speed
         self.index = -1
         self.goal = np.zeros(2)
@@ -308,7 +307,6 @@ class BoxPusher:
         if self.route is None or self.route_age >= REPLAN_EVERY:
             circles = np.column_stack([boxes, np.full(len(boxes), ROD_CLEARANCE)])
             self.route, self.route_age = self.planner.plan(rod, park, circles), 0
-            self._circles = circles
         carrot = self.route[-1]
         for p in self.route[1:]:
             if np.linalg.norm(p - rod) > 1e-3:
@@ -336,8 +334,7 @@ class _SequentialPushExpert(ScriptedExpert):
     """Runs a list of (box index, goal) pushes, then re-pushes boxes that drifted."""
 
     def _start_plan(self, obs: np.ndarray, rng: np.random.Generator, plan) -> None:
-        n = (len(obs) - 4) // 4
-        self.pusher = BoxPusher(GridPlanner(), n, speed=float(rng.uniform(*SPEED_FACTOR)))
+        self.pusher = BoxPusher(GridPlanner(), speed=float(rng.uniform(*SPEED_FACTOR)))
         self.plan = [
             (i, np.asarray(g) + rng.uniform(-GOAL_JITTER, GOAL_JITTER, 2)) for i, g in plan
         ]
@@ -414,7 +411,7 @@ class SortingExpert(_SequentialPushExpert):
 
     @property
     def mode_names(self) -> tuple[str, ...]:
-        return tuple("".join("RB"[c] for c in seq) for seq in self.sequences)
+        return sequence_names(self.num_boxes)
 
     def _plan(self, obs: np.ndarray, rng: np.random.Generator) -> None:
         n = (len(obs) - 4) // 4
@@ -424,7 +421,7 @@ class SortingExpert(_SequentialPushExpert):
                 f"num_boxes={self.num_boxes}"
             )
         half = n // 2
-        boxes = np.asarray(obs[4:], dtype=np.float64).reshape(-1, 4)[:, :2]
+        boxes = BoxPusher.boxes(obs)
         remaining = {0: list(range(half)), 1: list(range(half, n))}
         slots = {c: list(SORT_SLOTS[half][c]) for c in (0, 1)}
         plan = []
