@@ -112,6 +112,14 @@ class VFPConfig(PolicyConfig):
     even splits even. Training is unaffected. Measured on one Avoiding checkpoint (quickstart
     budget, 100 episodes): T = 1 / 0.5 / 0.25 / 0.1 gave success 0.49 / 0.64 / 0.68 / 0.79 and
     entropy 0.81 / 0.74 / 0.72 / 0.48."""
+    assign_at_zero: bool = True
+    """``assignment="best"``: pick the responsible expert by its error at ``t = 0`` - on the
+    one-step inference path, the expert whose one-step chunk ``a_0 + v_k(a_0, 0, s)`` is closest
+    to the demo chunk (a k-means step) - instead of at the training sample's random ``t``; one
+    extra no-grad pass of the experts. At a random ``t`` the winner of a chunk changed from step
+    to step and each expert learned a blend of paths. Measured on Avoiding, 480 demos, 9,000
+    steps, seed 0, 100 episodes: success 0.89 (entropy 0.66) vs 0.76 (0.81) at a random ``t``,
+    and higher at every checkpoint from 2,000 steps on; 200 demos, 7,000 steps: 0.84 (0.78)."""
     wta_epsilon: float = 0.05
     """``assignment="best"``: share of the flow loss spread evenly over the non-winning experts
     (keeps every expert trained, against dead experts)."""
@@ -393,7 +401,12 @@ class VariationalFlowPolicy(Policy):
         a_t = a0 + t[:, None, None] * (a1 - a0)
         v = self.decoder(a_t, t * TIME_SCALE, s)  # all experts: [K, B, H, A]
         err = (v - (a1 - a0)).square().flatten(2).mean(-1)  # [K, B]
-        best = err.detach().argmin(0)  # E step: the responsible expert per chunk
+        if cfg.assign_at_zero:
+            with torch.no_grad():  # E step on the inference path: one-step chunks from a0
+                v0 = self.decoder(a0, torch.zeros_like(t), s)
+                best = (v0 - (a1 - a0)).square().flatten(2).mean(-1).argmin(0)
+        else:
+            best = err.detach().argmin(0)  # E step: the responsible expert per chunk
         weight = F.one_hot(best, k).to(err.dtype) * (1 - cfg.wta_epsilon) + cfg.wta_epsilon / k
         loss_fm = (weight.t() * err).sum(0).mean()  # M step for the experts
         logits_q = self.encoder(torch.cat([a1.flatten(1), s], dim=-1))
