@@ -37,7 +37,9 @@ class SequenceDataset:
     :meth:`get_batch` gathers many at once (the trainer uses it instead of a DataLoader).
 
     Args:
-        dataset_id: Minari dataset id (any dataset with flat Box observation/action spaces).
+        dataset_id: Minari dataset id (any dataset with flat Box observation/action spaces, or
+            a goal-env Dict observation space such as D4RL/kitchen/*: its ``observation``
+            entry is used, see :func:`_flat_observation_key`).
         n_obs_steps: observations per window.
         horizon: actions per window.
         n_action_steps: actions executed per replan; sets the padding after episode ends.
@@ -165,15 +167,33 @@ class SequenceDataset:
         )
 
 
+def _flat_observation_key(space) -> str | None:
+    """``None`` for a flat Box observation space; ``"observation"`` for a goal-env Dict space
+    (the D4RL kitchen layout: ``observation`` (59-D Box), ``achieved_goal``, ``desired_goal``).
+
+    Goal-env datasets are read through their ``observation`` entry alone: in the D4RL kitchen
+    datasets the goals are a fixed desired configuration and object joint positions that
+    ``observation`` already holds, so the flat vector is the same 59-D state that
+    ``vfp/Kitchen-v0`` observes, and a policy trained on either plays in either.
+    """
+    from gymnasium import spaces
+
+    if isinstance(space, spaces.Dict) and "observation" in space.spaces:
+        return "observation"
+    return None
+
+
 def _minari_episodes(dataset_id: str):
     from gymnasium import spaces
 
     data = load_minari(dataset_id)
-    for name, space in (("observation", data.observation_space), ("action", data.action_space)):
+    obs_key = _flat_observation_key(data.observation_space)
+    obs_space = data.observation_space[obs_key] if obs_key else data.observation_space
+    for name, space in (("observation", obs_space), ("action", data.action_space)):
         if not isinstance(space, spaces.Box) or len(space.shape) != 1:
             raise ValueError(
                 f"dataset {dataset_id!r} has {name} space {space}; SequenceDataset needs a flat "
-                "Box (1-D) space"
+                "Box (1-D) space, or a Dict space with a 1-D Box 'observation' entry"
             )
     for ep in data.iterate_episodes():
         infos = ep.infos or {}
@@ -182,4 +202,5 @@ def _minari_episodes(dataset_id: str):
             mode = int(np.asarray(infos["demo_mode"])[0])
         elif "mode" in infos:
             mode = int(np.asarray(infos["mode"])[-1])
-        yield {"observations": ep.observations, "actions": ep.actions, "mode": mode}
+        obs = ep.observations[obs_key] if obs_key else ep.observations
+        yield {"observations": obs, "actions": ep.actions, "mode": mode}

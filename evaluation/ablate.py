@@ -23,6 +23,7 @@ def ablation_variants(num_experts=(1, 2, 4, 8), ot_weights=(0.01, 0.1, 1.0)) -> 
         "w/o MoE": {"use_moe": False},
         # This project's design choices, each undone on its own.
         "gate routing": {"assignment": "gate"},
+        "assign at random t": {"assign_at_zero": False},
         "prior T=1": {"prior_temperature": 1.0},
     }
     for k in num_experts:

@@ -48,6 +48,58 @@ def cmd_demos_plot(args: argparse.Namespace) -> int:
     return 0
 
 
+class _ExpertAgent:
+    """A scripted expert behind the rollout-agent interface of ``record_video``
+    (``reset(mask)``, ``act(obs[1, D]) -> [1, A]``): episode ``j`` draws its mode and noise
+    from ``seed + j``, as ``run_expert_episode`` does."""
+
+    def __init__(self, expert, seed: int, mode: int | None) -> None:
+        self.expert, self.seed, self.mode = expert, seed, mode
+        self.episode, self.fresh = -1, False
+
+    def reset(self, mask) -> None:
+        self.episode += 1
+        self.fresh = True
+
+    def act(self, obs):
+        import numpy as np
+
+        if self.fresh:
+            rng = np.random.default_rng(self.seed + self.episode)
+            self.expert.reset(obs[0], rng, self.mode)
+            self.fresh = False
+        return self.expert.act(obs[0])[None]
+
+
+def cmd_demos_video(args: argparse.Namespace) -> int:
+    import demos
+    from evaluation.video import record_video
+
+    env_kwargs = _env_kwargs(args.env_kwargs)
+    expert = demos.make_expert(args.env_id, env_kwargs)
+    if args.mode is not None and not 0 <= args.mode < expert.num_modes:
+        raise ValueError(
+            f"--mode {args.mode!r} is not valid for {args.env_id}; valid modes are "
+            f"{expert.describe_modes()}"
+        )
+    if args.episodes < 1:
+        raise ValueError(f"--episodes must be a positive number of episodes, got {args.episodes}")
+    name = args.env_id.replace("/", "_") + ".mp4"
+    out = args.out or Path("runs") / "videos" / name
+    path = record_video(
+        _ExpertAgent(expert, args.seed, args.mode),
+        args.env_id,
+        out,
+        n_episodes=args.episodes,
+        seed=args.seed,
+        env_kwargs=env_kwargs,
+        frame_every=args.frame_every,
+        size=args.size,
+    )
+    print(f"wrote {path} ({args.episodes} expert episodes of {args.env_id})")
+    return 0
+
+
 def _overrides(pairs: list[str] | None) -> dict:
     return _env_kwargs(pairs)
 
@@ -181,6 +233,16 @@ def build_parser() -> argparse.ArgumentParser:
     pl.add_argument("--out", type=Path, default=None)
     pl.add_argument("--max-episodes", type=int, default=None)
     pl.set_defaults(func=cmd_demos_plot)
+    v = demos_sub.add_parser("video", help="mp4 of scripted demo episodes of any env")
+    v.add_argument("env_id", help="e.g. vfp/Kitchen-v0")
+    v.add_argument("--episodes", type=int, default=3, help="episodes, one after the other")
+    v.add_argument("--seed", type=int, default=0, help="episode j uses seed + j")
+    v.add_argument("--mode", type=int, default=None, help="demonstrate only this mode id")
+    v.add_argument("--out", type=Path, default=None, help="default runs/videos/<env>.mp4")
+    v.add_argument("--size", type=int, default=320, help="frame width and height, pixels")
+    v.add_argument("--frame-every", type=int, default=2, help="keep every n-th frame")
+    v.add_argument("--env-kwargs", nargs="*", metavar="KEY=VALUE", help="e.g. num_boxes=6")
+    v.set_defaults(func=cmd_demos_video)
 
     t = sub.add_parser("train", help="train one policy on a Minari dataset")
     t.add_argument("--policy", required=True, help="dp | fp | fm | vfp")

@@ -136,8 +136,9 @@ def test_same_seed_same_weights_on_cpu(name):
         dict(use_moe=False),
         dict(num_experts=1),
         dict(use_ot=False, num_experts=3),
+        dict(assign_at_zero=False),
     ],
-    ids=["gate", "soft-gate", "diffusion-prior", "no-moe", "k1", "no-ot-k3"],
+    ids=["gate", "soft-gate", "diffusion-prior", "no-moe", "k1", "no-ot-k3", "assign-random-t"],
 )
 def test_vfp_variants_train_and_act(variant):
     """Every switch the ablations use builds, trains and acts (one expert, one step)."""

@@ -9,10 +9,11 @@ from __future__ import annotations
 import gymnasium as gym
 
 from vfp_envs.avoiding import AvoidingEnv
+from vfp_envs.kitchen import KitchenEnv
 from vfp_envs.pushing import PushingEnv
 from vfp_envs.sorting import SortingEnv
 
-__all__ = ["AvoidingEnv", "ENV_IDS", "PushingEnv", "SortingEnv"]
+__all__ = ["AvoidingEnv", "ENV_IDS", "KitchenEnv", "PushingEnv", "SortingEnv"]
 
 #: id -> (entry point, max_episode_steps); Sorting truncates itself (its limit depends on
 #: ``num_boxes``).
@@ -20,6 +21,7 @@ _REGISTRY = {
     "vfp/Avoiding-v0": ("vfp_envs.avoiding:AvoidingEnv", 200),
     "vfp/Pushing-v0": ("vfp_envs.pushing:PushingEnv", 400),
     "vfp/Sorting-v0": ("vfp_envs.sorting:SortingEnv", None),
+    "vfp/Kitchen-v0": ("vfp_envs.kitchen:KitchenEnv", 650),
 }
 
 for _env_id, (_entry_point, _max_steps) in _REGISTRY.items():

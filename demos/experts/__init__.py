@@ -4,11 +4,12 @@ from __future__ import annotations
 
 from demos.experts.avoiding import AvoidingExpert
 from demos.experts.base import ScriptedExpert
+from demos.experts.kitchen import KitchenExpert
 from demos.experts.pushing import PushingExpert, SortingExpert
 
 #: env id -> expert class
 EXPERTS: dict[str, type[ScriptedExpert]] = {
-    cls.env_id: cls for cls in (AvoidingExpert, PushingExpert, SortingExpert)
+    cls.env_id: cls for cls in (AvoidingExpert, PushingExpert, SortingExpert, KitchenExpert)
 }
 
 
@@ -28,6 +29,7 @@ def make_expert(env_id: str, env_kwargs: dict | None = None) -> ScriptedExpert:
 __all__ = [
     "AvoidingExpert",
     "EXPERTS",
+    "KitchenExpert",
     "PushingExpert",
     "ScriptedExpert",
     "SortingExpert",

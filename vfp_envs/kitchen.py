@@ -1,0 +1,299 @@
+"""``vfp/Kitchen-v0``: Franka Kitchen (Gymnasium-Robotics ``FrankaKitchen-v1``), seven tasks,
+modes = which task is done first."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any, ClassVar
+
+import gymnasium as gym
+import mujoco
+import numpy as np
+from gymnasium import spaces
+
+#: The seven tasks, in the fixed order that defines task (and mode) indices.
+TASKS = (
+    "microwave",
+    "kettle",
+    "light switch",
+    "slide cabinet",
+    "hinge cabinet",
+    "bottom burner",
+    "top burner",
+)
+#: An episode succeeds (and terminates) once this many tasks are completed (fewer when the
+#: env is made with fewer ``tasks``: then all of them).
+SUCCESS_TASKS = 4
+#: Perturbed starts (``reset(options={"perturb": 1.0})``): uniform half-ranges of the offsets
+#: added to the seven arm joints (rad) and to the kettle's x, y position (m), times the scale.
+PERTURB_JOINTS = 0.05
+PERTURB_KETTLE_XY = 0.02
+#: qpos indices of the kettle's x, y (its free joint starts at qpos 23).
+KETTLE_XY_QPOS = (23, 24)
+
+OBS_DIM = 59
+ACTION_DIM = 9
+
+
+def _wrapped_class():
+    # Imported lazily: gymnasium_robotics takes ~1 s to import, and only this env needs it.
+    from gymnasium_robotics.envs.franka_kitchen import KitchenEnv
+
+    return KitchenEnv
+
+
+def kitchen_model_path() -> Path:
+    """Path of the MJCF model ``FrankaKitchen-v1`` loads (experts build their own kinematics
+    from it)."""
+    import gymnasium_robotics.envs.franka_kitchen as fk
+
+    path = Path(fk.__file__).parent.parent / "assets/kitchen_franka/kitchen_assets"
+    return (path / "kitchen_env_model.xml").resolve()
+
+
+class KitchenEnv(gym.Env):
+    """Franka Kitchen with seven tasks; the behaviour mode is the task done first.
+
+    ## Description
+    A thin wrapper of Gymnasium-Robotics ``FrankaKitchen-v1`` (the D4RL / Relay Policy
+    Learning kitchen: a 9-DoF Franka Panda in front of a microwave, a kettle, a light switch,
+    a slide cabinet, a hinge cabinet and four oven knobs). All seven tasks are active; the
+    wrapped env never terminates by itself (``terminate_on_tasks_completed=False``), this env
+    decides. A task is completed when its object joints are within 0.3 (Euclidean norm) of the
+    goal, as in the wrapped env; a completed task stays counted even if it is undone later.
+
+    ## Action space
+    `Box(-1, 1, (9,), float32)`, as the wrapped env: joint-velocity commands. The simulator's
+    position actuators get ``ctrl = observed qpos + 2 * a * dt`` (dt = 0.08 s), so one step
+    moves an arm joint by at most 0.16 rad.
+
+    | index | action                               | range   |
+    |-------|--------------------------------------|---------|
+    | 0-6   | arm joints 1-7 velocity              | [-1, 1] |
+    | 7, 8  | finger joints (+1 opens, -1 closes)  | [-1, 1] |
+
+    Values outside the range are clipped. A wrong shape or a NaN/inf raises ``ValueError`` and
+    leaves the simulator untouched.
+
+    ## Observation space
+    `Box(-inf, inf, (59,), float32)`: the wrapped env's ``observation`` entry (noisy:
+    about 1e-3 on robot joints, 5e-5 on objects).
+
+    | index | observation                                    | unit      |
+    |-------|------------------------------------------------|-----------|
+    | 0-6   | arm joint positions                            | rad       |
+    | 7, 8  | finger joint positions (0 .. 0.04)             | m         |
+    | 9-15  | arm joint velocities                           | rad/s     |
+    | 16, 17| finger joint velocities                        | m/s       |
+    | 18-21 | bottom-right / bottom-left burner knob + slide (qpos 9-12)  | rad, m |
+    | 22-25 | top-right / top-left burner knob + slide (qpos 13-16)       | rad, m |
+    | 26, 27| light switch, light (qpos 17-18)               | rad, m    |
+    | 28    | slide cabinet door (qpos 19)                   | m         |
+    | 29, 30| left, right hinge cabinet door (qpos 20-21)    | rad       |
+    | 31    | microwave door (qpos 22)                       | rad       |
+    | 32-38 | kettle position xyz and quaternion wxyz (qpos 23-29) | m, -  |
+    | 39-58 | velocities of the object joints above (qvel 9-28)     | /s    |
+
+    Task completion reads: bottom burner qpos 11-12 (obs 20-21), top burner qpos 15-16
+    (obs 24-25), light switch qpos 17-18, slide cabinet qpos 19, hinge cabinet qpos 20-21,
+    microwave qpos 22, kettle qpos 23-29.
+
+    ## Rewards and success
+    Reward per step = number of tasks newly completed on that step. ``info["is_success"]`` is
+    True once 4 tasks are completed (all of ``tasks`` when fewer are given); the episode then
+    *terminates* (success is the end of a demonstration: the remaining tasks are not asked
+    for). Registered with ``max_episode_steps=650`` (truncation): 22% more than the longest
+    of 40 random-order scripted 4-task demos (532 steps; mean 347).
+
+    ## Modes
+    ``info["mode"]`` is -1 until a task is completed, then the index in ``TASKS`` of the
+    first completed task (7 modes, ``mode_names`` = the task names). The full sequence is in
+    ``info["completion_order"]`` (tuple of task indices) and ``info["tasks_completed"]``
+    (list of names), for sequence statistics. Tasks completed on the same step are ordered
+    by their index.
+
+    ## Arguments
+    - ``tasks``: the tasks that count (a subset of the seven names; default all seven). An
+      unknown name raises ``ValueError`` listing the seven.
+    - ``render_mode``: ``None`` or ``"rgb_array"`` (the wrapped env's camera, headless with
+      ``MUJOCO_GL=egl``; the GL context is created on the first ``render()``).
+    - ``width``, ``height``: frame size in pixels (default 480 x 480).
+
+    ## Reset options
+    ``reset(options={"perturb": s})`` (``s`` a float, ``True`` = 1.0) starts from a perturbed
+    state: every arm joint offset uniformly by ``±0.05 s`` rad and the kettle by ``±0.02 s`` m
+    in x and y, drawn from ``self.np_random`` (same seed, same start). The default start is
+    the wrapped env's fixed initial state.
+
+    ## Version history
+    - v0: initial release (Gymnasium-Robotics 1.4.2 ``FrankaKitchen-v1``).
+    """
+
+    metadata: ClassVar[dict[str, Any]] = {"render_modes": ["rgb_array"], "render_fps": 12}
+    num_modes = len(TASKS)
+    mode_names = TASKS
+
+    def __init__(
+        self,
+        tasks: tuple[str, ...] | list[str] = TASKS,
+        render_mode: str | None = None,
+        width: int = 480,
+        height: int = 480,
+    ) -> None:
+        tasks = (tasks,) if isinstance(tasks, str) else tuple(tasks)
+        unknown = [t for t in tasks if t not in TASKS]
+        if unknown or not tasks or len(set(tasks)) != len(tasks):
+            raise ValueError(
+                f"tasks={list(tasks)!r} is not a non-empty set of Kitchen tasks "
+                f"(unknown: {unknown}); expected distinct names among {list(TASKS)}"
+            )
+        if render_mode is not None and render_mode not in self.metadata["render_modes"]:
+            raise ValueError(
+                f"render_mode={render_mode!r} is not supported; expected one of "
+                f"{self.metadata['render_modes']} or None"
+            )
+        self.tasks = tuple(t for t in TASKS if t in tasks)
+        self.render_mode = render_mode
+        self.width, self.height = int(width), int(height)
+        self.success_tasks = min(SUCCESS_TASKS, len(self.tasks))
+        self._kitchen = _wrapped_class()(
+            tasks_to_complete=list(self.tasks),
+            terminate_on_tasks_completed=False,
+            render_mode=render_mode,
+            width=self.width,
+            height=self.height,
+        )
+        self._robot = self._kitchen.robot_env
+        self._init_qpos = np.array(self._robot.init_qpos, dtype=np.float64)
+        self.dt = float(self._robot.dt)
+        self.observation_space = spaces.Box(-np.inf, np.inf, shape=(OBS_DIM,), dtype=np.float32)
+        self.action_space = spaces.Box(-1.0, 1.0, shape=(ACTION_DIM,), dtype=np.float32)
+        self._order: list[int] = []
+
+    @property
+    def model(self) -> mujoco.MjModel:
+        """The wrapped env's ``MjModel`` (read-only use: tests, rendering)."""
+        return self._kitchen.model
+
+    @property
+    def data(self) -> mujoco.MjData:
+        """The wrapped env's ``MjData``."""
+        return self._kitchen.data
+
+    # -- gymnasium API ----------------------------------------------------------------------
+    def reset(
+        self, *, seed: int | None = None, options: dict[str, Any] | None = None
+    ) -> tuple[np.ndarray, dict[str, Any]]:
+        super().reset(seed=seed)
+        options = dict(options or {})
+        scale = float(options.pop("perturb", 0.0))
+        if options:
+            raise ValueError(f"unknown reset options {sorted(options)}; expected 'perturb'")
+        qpos = self._init_qpos.copy()
+        if scale:
+            qpos[:7] += self.np_random.uniform(-1, 1, 7) * PERTURB_JOINTS * scale
+            qpos[list(KETTLE_XY_QPOS)] += self.np_random.uniform(-1, 1, 2) * (
+                PERTURB_KETTLE_XY * scale
+            )
+        self._robot.init_qpos = qpos
+        # The wrapped env's observation noise comes from its own generator: seed it from ours,
+        # so one seed fixes the whole episode and seedless resets continue deterministically.
+        obs, _ = self._kitchen.reset(seed=int(self.np_random.integers(2**31 - 1)))
+        self._order = []
+        return obs["observation"].astype(np.float32), self._get_info()
+
+    def step(self, action: Any) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
+        action = self._validate_action(action)
+        obs, _, _, _, info = self._kitchen.step(np.clip(action, -1.0, 1.0))
+        new = sorted(TASKS.index(t) for t in info["step_task_completions"])
+        self._order.extend(i for i in new if i not in self._order)
+        info = self._get_info()
+        return (
+            obs["observation"].astype(np.float32),
+            float(len(new)),
+            info["is_success"],
+            False,
+            info,
+        )
+
+    def render(self) -> np.ndarray | None:
+        """An ``(height, width, 3)`` uint8 frame from the wrapped env's camera."""
+        if self.render_mode is None:
+            gym.logger.warn("render() called with render_mode=None; pass render_mode='rgb_array'")
+            return None
+        return self._kitchen.render()
+
+    def close(self) -> None:
+        self._kitchen.close()
+
+    # -- helpers ----------------------------------------------------------------------------
+    def _validate_action(self, action: Any) -> np.ndarray:
+        """``action`` as float64 [9], or ``ValueError`` before the simulator is touched."""
+        shape = np.shape(action)
+        if shape != self.action_space.shape:
+            raise ValueError(
+                f"action has shape {shape}; expected {self.action_space.shape} (KitchenEnv "
+                f"action space {self.action_space})"
+            )
+        values = np.asarray(action, dtype=np.float64)
+        if not np.isfinite(values).all():
+            raise ValueError(
+                f"action {values.tolist()} contains NaN or inf; the state was not changed"
+            )
+        return values
+
+    def _get_info(self) -> dict[str, Any]:
+        order = tuple(self._order)
+        return {
+            "is_success": len(order) >= self.success_tasks,
+            "mode": order[0] if order else -1,
+            "tasks_completed": [TASKS[i] for i in order],
+            "completion_order": order,
+        }
+
+    # -- copying and pickling ---------------------------------------------------------------
+    def __getstate__(self) -> dict[str, Any]:
+        # The wrapped env (EzPickle) would come back freshly constructed; keep its full state.
+        k, r = self._kitchen, self._robot
+        state = {key: v for key, v in self.__dict__.items() if key not in ("_kitchen", "_robot")}
+        state["_sim"] = {
+            "physics": _physics_state(k.model, k.data),
+            "robot_rng": r.np_random.bit_generator.state if r._np_random is not None else None,
+            "last_robot_qpos": getattr(r, "_last_robot_qpos", None),
+            "tasks_to_complete": set(k.tasks_to_complete),
+            "episode_task_completions": list(k.episode_task_completions),
+        }
+        return state
+
+    def __setstate__(self, state: dict[str, Any]) -> None:
+        sim = state.pop("_sim")
+        self.__dict__.update(state)
+        self._kitchen = _wrapped_class()(
+            tasks_to_complete=list(self.tasks),
+            terminate_on_tasks_completed=False,
+            render_mode=self.render_mode,
+            width=self.width,
+            height=self.height,
+        )
+        self._robot = k = self._kitchen.robot_env
+        k.init_qpos = self._init_qpos.copy()
+        spec = mujoco.mjtState.mjSTATE_INTEGRATION
+        mujoco.mj_setState(k.model, k.data, sim["physics"], spec)
+        mujoco.mj_forward(k.model, k.data)
+        if sim["robot_rng"] is not None:
+            k.np_random = np.random.default_rng()
+            k.np_random.bit_generator.state = sim["robot_rng"]
+        if sim["last_robot_qpos"] is not None:
+            k._last_robot_qpos = np.array(sim["last_robot_qpos"])
+        self._kitchen.tasks_to_complete = set(sim["tasks_to_complete"])
+        self._kitchen.episode_task_completions[:] = sim["episode_task_completions"]
+
+
+def _physics_state(model: mujoco.MjModel, data: mujoco.MjData) -> np.ndarray:
+    spec = mujoco.mjtState.mjSTATE_INTEGRATION
+    state = np.empty(mujoco.mj_stateSize(model, spec))
+    mujoco.mj_getState(model, data, state, spec)
+    return state
+
+
+__all__ = ["KitchenEnv", "SUCCESS_TASKS", "TASKS", "kitchen_model_path"]
