@@ -137,15 +137,16 @@ def train_policy(
     return policies.train(policy, dataset, train_cfg, out=out, resume=resume), dataset
 
 
-def format_table(results: dict[str, EvalResult]) -> str:
+def format_table(results: dict[str, EvalResult], return_label: str | None = None) -> str:
     """The paper-style markdown table (Tables II/III): method, NFE, success, entropy, speed;
-    with a context-conditional entropy column when the rollouts repeated start contexts."""
+    with a context-conditional entropy column when the rollouts repeated start contexts, and
+    a mean-return column headed ``return_label`` when given (the env's ``return_label``, e.g.
+    Kitchen's tasks completed per episode, the paper's Kitchen column)."""
     conditional = any(r.entropy_conditional is not None for r in results.values())
-    extra = " cond. entropy |" if conditional else ""
-    lines = [
-        f"| policy | NFE | success | entropy |{extra} modes | latency ms (p95) | active params |",
-        "|---|---|---|---|" + ("---|" if conditional else "") + "---|---|---|",
-    ]
+    columns = ["policy", "NFE", "success", *([return_label] if return_label else []), "entropy"]
+    columns += [*(["cond. entropy"] if conditional else []), "modes", "latency ms (p95)"]
+    columns.append("active params")
+    lines = ["| " + " | ".join(columns) + " |", "|" + "---|" * len(columns)]
     for key, r in results.items():
         std = f" ± {r.success_std:.2f}" if r.success_std is not None else ""
         ent_std = f" ± {r.entropy_std:.2f}" if r.entropy_std is not None else ""
@@ -166,10 +167,23 @@ def format_table(results: dict[str, EvalResult]) -> str:
         params = "-" if r.active_parameters is None else f"{r.active_parameters / 1e6:.2f} M"
         modes = f"{sum(1 for c in r.mode_counts if c > 0)}/{len(r.mode_counts)}"
         lines.append(
-            f"| {POLICY_LABELS.get(key, key)} | {nfe} | {r.success_rate:.2f}{std} | {ent} | "
+            f"| {POLICY_LABELS.get(key, key)} | {nfe} | {r.success_rate:.2f}{std} | "
+            + (f"{r.reward_mean:.2f} | " if return_label else "")
+            + f"{ent} | "
             f"{modes} | {lat} | {params} |"
         )
     return "\n".join(lines)
+
+
+def _return_label(env_id: str, env_kwargs: dict[str, Any] | None) -> str | None:
+    """The env class's ``return_label`` (what an episode's summed reward counts), if any."""
+    import gymnasium as gym
+
+    env = gym.make(env_id, **(env_kwargs or {}))
+    try:
+        return getattr(env.unwrapped, "return_label", None)
+    finally:
+        env.close()
 
 
 def write_plots(
@@ -305,7 +319,7 @@ def compare(
         )  # fmt: skip
         print(results[name].summary())
     wall = time.perf_counter() - start
-    table = format_table(results)
+    table = format_table(results, _return_label(env_id, env_kwargs))
     print()
     print(table)
     paths = write_plots(results, env_id, out, env_kwargs=env_kwargs)

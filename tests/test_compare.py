@@ -95,3 +95,22 @@ def test_protocol_dataset_has_the_protocols_size(tmp_path, monkeypatch):
     stamp = demos.dataset_path(second).stat().st_mtime_ns
     assert ensure_dataset("vfp/Avoiding-v0", None, large) == second
     assert demos.dataset_path(second).stat().st_mtime_ns == stamp  # reused, not regenerated
+
+
+@pytest.mark.slow
+def test_kitchen_compare_reports_tasks_per_episode(tmp_path, capsys):
+    """Kitchen runs through `vfp compare` (demos, training, evaluation) and its table carries the
+    paper's Kitchen column, tasks completed per episode, next to success and first-task entropy."""
+    dataset = "test/kitchen/compare-v0"
+    assert main(["demos", "generate", "vfp/Kitchen-v0", "--episodes", "2", "--dataset-id",
+                 dataset, "--workers", "1"]) == 0  # fmt: skip
+    out = tmp_path / "kitchen"
+    rc = main([
+        "compare", "--env", "vfp/Kitchen-v0", "--policies", "vfp", "--train-steps", "5",
+        "--episodes", "1", "--out", str(out), "--dataset", dataset,
+    ])  # fmt: skip
+    assert rc == 0
+    assert "| policy | NFE | success | tasks / episode | entropy |" in capsys.readouterr().out
+    result = json.loads((out / "results.json").read_text())["policies"]["vfp"]
+    assert result["n_episodes"] == 1 and len(result["mode_counts"]) == 7
+    assert result["reward_mean"] >= 0

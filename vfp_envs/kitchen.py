@@ -132,6 +132,8 @@ class KitchenEnv(gym.Env):
     metadata: ClassVar[dict[str, Any]] = {"render_modes": ["rgb_array"], "render_fps": 12}
     num_modes = len(TASKS)
     mode_names = TASKS
+    #: What an episode's return counts (``vfp compare`` reports its mean, the paper's column).
+    return_label = "tasks / episode"
 
     def __init__(
         self,

@@ -108,6 +108,9 @@ class SortingEnv(BoxTaskEnv):
     - v0: initial release.
     """
 
+    #: What an episode's return counts (``vfp compare`` reports its mean).
+    return_label = "boxes sorted / episode"
+
     def __init__(
         self,
         num_boxes: int = 4,

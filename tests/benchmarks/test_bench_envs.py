@@ -21,7 +21,32 @@ def _actions(space: gym.spaces.Box) -> np.ndarray:
     return rng.uniform(space.low, space.high, size=(STEPS, *space.shape)).astype(np.float32)
 
 
-@pytest.mark.parametrize("env_id", vfp_envs.ENV_IDS)
+#: Envs that wrap another Gymnasium env: their baseline is the wrapped env's own step.
+WRAPPERS = {"vfp/Kitchen-v0"}
+#: Wrapped-env baselines must keep this fraction of their speed (Kitchen: < 10% overhead).
+WRAPPER_TARGET = 0.9
+MUJOCO_IDS = [env_id for env_id in vfp_envs.ENV_IDS if env_id not in WRAPPERS]
+
+
+@pytest.mark.parametrize("env_id", sorted(WRAPPERS))
+def test_wrapped_env_step(benchmark, env_id):
+    """Baseline of a wrapper: the wrapped env's step (Kitchen: Gymnasium-Robotics'
+    ``FrankaKitchen-v1`` class, seven tasks, no termination), with the same actions."""
+    wrapped = gym.make(env_id).unwrapped._kitchen
+    actions = _actions(wrapped.action_space)
+    wrapped.reset(seed=0)
+
+    def run():
+        for a in actions:
+            wrapped.step(a)
+
+    benchmark.extra_info["steps_per_call"] = STEPS
+    benchmark(run)
+    record(benchmark, f"raw:{env_id}")
+    wrapped.close()
+
+
+@pytest.mark.parametrize("env_id", MUJOCO_IDS)
 def test_raw_mujoco_loop(benchmark, env_id):
     """Baseline: ``mj_step`` with the env's substeps and nothing around it."""
     env = gym.make(env_id).unwrapped
@@ -57,10 +82,13 @@ def test_env_step_random_actions(benchmark, env_id):
     benchmark(run)
     record(benchmark, f"env:{env_id}")
     rate(f"{env_id} env steps/s (one core)", f"env:{env_id}", STEPS, STEP_TARGETS.get(env_id))
-    # env speed as a fraction of the raw loop = raw time / env time (target >= 0.5)
+    # env speed as a fraction of the baseline = baseline time / env time: >= 0.5 of the raw
+    # MuJoCo loop, >= 0.9 of a wrapped env (the wrapper adds < 10%)
+    wrapper = env_id in WRAPPERS
     ratio(
-        f"{env_id} env steps/s as a fraction of the raw loop", f"raw:{env_id}", f"env:{env_id}", 0.5
-    )
+        f"{env_id} env steps/s as a fraction of the {'wrapped env' if wrapper else 'raw loop'}",
+        f"raw:{env_id}", f"env:{env_id}", WRAPPER_TARGET if wrapper else 0.5,
+    )  # fmt: skip
     env.close()
 
 
