@@ -30,7 +30,10 @@ class Agent(Protocol):
 class EvalResult:
     """Evaluation of one policy (or the mean over several training seeds) on one env.
 
-    Field names are the public API (DESIGN.md) and the keys of ``results.json``.
+    Field names are the public API (DESIGN.md) and the keys of ``results.json``. ``entropy``
+    and ``mode_counts`` are over the modes of successful episodes, or, for envs whose class
+    sets ``modes_need_success = False`` (Kitchen: the first task), of every episode whose mode
+    was determined.
     """
 
     env_id: str
@@ -291,6 +294,8 @@ def _evaluate_one(
             label, policy_obj = name or default_name, policy
         probe = gym.make(env_id, **env_kwargs)
         num_modes = int(getattr(probe.unwrapped, "num_modes", 0) or 0)
+        # Kitchen's mode (the first task) is defined once a task is done, success or not.
+        modes_need_success = bool(getattr(probe.unwrapped, "modes_need_success", True))
         probe.close()
         torch.manual_seed(seed)
         rollouts = _rollouts(env, agent, n_episodes, seed, rollouts_per_context, progress, label)
@@ -299,7 +304,10 @@ def _evaluate_one(
 
     successes = [r["success"] for r in rollouts]
     modes = [r["mode"] for r in rollouts]
-    success_modes = [m for m, s in zip(modes, successes, strict=True) if s]
+    counted = [
+        s or (not modes_need_success and m >= 0) for m, s in zip(modes, successes, strict=True)
+    ]
+    success_modes = [m for m, c in zip(modes, counted, strict=True) if c]
     counts = [0] * num_modes
     for m in success_modes:
         if 0 <= m < num_modes:
@@ -308,7 +316,7 @@ def _evaluate_one(
     if num_modes >= 2:
         entropy = behaviour_entropy(success_modes, num_modes)
         if rollouts_per_context > 1:  # one rollout per context: conditional entropy is 0
-            contexts = [r["context"] for r, s in zip(rollouts, successes, strict=True) if s]
+            contexts = [r["context"] for r, c in zip(rollouts, counted, strict=True) if c]
             entropy_c = conditional_behaviour_entropy(success_modes, contexts, num_modes)
     lat_med = lat_p95 = None
     if policy_obj is not None:

@@ -134,6 +134,9 @@ class KitchenEnv(gym.Env):
     mode_names = TASKS
     #: What an episode's return counts (``vfp compare`` reports its mean, the paper's column).
     return_label = "tasks / episode"
+    #: The evaluator's mode statistics (entropy over the first task) count every episode that
+    #: completed a task, not only successful ones (a first task is a choice made either way).
+    modes_need_success = False
 
     def __init__(
         self,
