@@ -116,8 +116,15 @@ PRIMITIVES: dict[str, dict] = {
         "joint": "knob_Joint_2",
         "pregrasp": (0.0, -0.12, 0.0),
         "grasp": (0.0, -0.025, 0.0),  # 2.5 cm short of the knob site
+        # Hand pitched 0.25 rad about world x (pointing slightly down at the knob): with a level
+        # hand joint 6 sits at its upper limit (2.11) and the hand drifts 2-4 cm toward -x on
+        # the approach (8/50 perturbed starts missed the knob); pitched, joint 6 stays near
+        # 1.98 at the grasp and the pre-grasp is reached within 1 cm. Approach and grasp only:
+        # the twist levels the hand (a pitched twist swings it into the light lever: 29/40
+        # random orders instead of 39/40).
+        "pitch": -0.25,
         "approach_speed": 0.015,
-        "pregrasp_tol": 0.02,  # (a 1-2 cm standing error remains here: wrist at its limit)
+        "pregrasp_tol": 0.01,
         "close_steps": 7,
         "twist_speed": 0.1,  # rad per step about world +y
         "twist_max": 1.35,
@@ -263,6 +270,13 @@ class KitchenArm:
         return q
 
 
+def _hand_rot(name: str) -> np.ndarray:
+    """Hand orientation of a task's pre-grasp and grasp (``pitch``: about world x)."""
+    if name == "kettle":
+        return R_KETTLE
+    return rot("x", PRIMITIVES[name].get("pitch", 0.0)) @ R_FORWARD
+
+
 def _clip_norm(v: np.ndarray, limit: float) -> np.ndarray:
     n = float(np.linalg.norm(v))
     return v if n <= limit else v * (limit / n)
@@ -352,7 +366,7 @@ class KitchenExpert(ScriptedExpert):
     def _pregrasp_pose(self, name: str) -> tuple[np.ndarray, np.ndarray]:
         p = PRIMITIVES[name]
         pos = self.arm.site_pos(p["site"]) + p["pregrasp"]
-        return pos, (R_KETTLE if name == "kettle" else R_FORWARD)
+        return pos, _hand_rot(name)
 
     def _transit(self, name: str, done: list[str], jitter: np.ndarray) -> Iterator[np.ndarray]:
         grip = CLOSE if name in ("light switch", "slide cabinet") else OPEN
@@ -453,8 +467,8 @@ class KitchenExpert(ScriptedExpert):
         yield from self._push(p, "slide_cabinet")
 
     def _burner(self, p: dict) -> Iterator[np.ndarray]:
-        yield from self._grasp(p, R_FORWARD)
-        _, r0 = self.arm.hand()
+        yield from self._grasp(p, rot("x", p.get("pitch", 0.0)) @ R_FORWARD)
+        # The twist levels the hand again (a pitched hand's twist swings it into the light).
         r0 = R_FORWARD
         p_hand, _ = self.arm.hand()
         phi = 0.0
