@@ -25,6 +25,10 @@ def _actions(space: gym.spaces.Box) -> np.ndarray:
 WRAPPERS = {"vfp/Kitchen-v0"}
 #: Wrapped-env baselines must keep this fraction of their speed (Kitchen: < 10% overhead).
 WRAPPER_TARGET = 0.9
+#: Both sides of a wrapper comparison reset every this many steps: random actions without
+#: resets wander into contact-heavy states whose physics costs 10x more (measured), which
+#: would compare states, not wrappers.
+WRAPPER_EPISODE = 250
 MUJOCO_IDS = [env_id for env_id in vfp_envs.ENV_IDS if env_id not in WRAPPERS]
 
 
@@ -34,10 +38,11 @@ def test_wrapped_env_step(benchmark, env_id):
     ``FrankaKitchen-v1`` class, seven tasks, no termination), with the same actions."""
     wrapped = gym.make(env_id).unwrapped._kitchen
     actions = _actions(wrapped.action_space)
-    wrapped.reset(seed=0)
 
     def run():
-        for a in actions:
+        for i, a in enumerate(actions):
+            if i % WRAPPER_EPISODE == 0:  # the same episodes as the wrapper's run below
+                wrapped.reset(seed=0)
             wrapped.step(a)
 
     benchmark.extra_info["steps_per_call"] = STEPS
@@ -71,9 +76,12 @@ def test_env_step_random_actions(benchmark, env_id):
     env = gym.make(env_id).unwrapped
     actions = _actions(env.action_space)
     env.reset(seed=0)
+    episode = WRAPPER_EPISODE if env_id in WRAPPERS else None
 
     def run():
-        for a in actions:
+        for i, a in enumerate(actions):
+            if episode and i % episode == 0:
+                env.reset(seed=0)
             _, _, terminated, truncated, _ = env.step(a)
             if terminated or truncated:
                 env.reset()
