@@ -175,15 +175,15 @@ def format_table(results: dict[str, EvalResult], return_label: str | None = None
     return "\n".join(lines)
 
 
-def _return_label(env_id: str, env_kwargs: dict[str, Any] | None) -> str | None:
-    """The env class's ``return_label`` (what an episode's summed reward counts), if any."""
+def _return_label(env_id: str) -> str | None:
+    """The env class's ``return_label`` (what an episode's summed reward counts), if any; read
+    from the registered entry point, without building the env."""
     import gymnasium as gym
+    from gymnasium.envs.registration import load_env_creator
 
-    env = gym.make(env_id, **(env_kwargs or {}))
-    try:
-        return getattr(env.unwrapped, "return_label", None)
-    finally:
-        env.close()
+    entry = gym.spec(env_id).entry_point
+    creator = load_env_creator(entry) if isinstance(entry, str) else entry
+    return getattr(creator, "return_label", None)
 
 
 def write_plots(
@@ -319,7 +319,7 @@ def compare(
         )  # fmt: skip
         print(results[name].summary())
     wall = time.perf_counter() - start
-    table = format_table(results, _return_label(env_id, env_kwargs))
+    table = format_table(results, _return_label(env_id))
     print()
     print(table)
     paths = write_plots(results, env_id, out, env_kwargs=env_kwargs)

@@ -307,17 +307,17 @@ def _evaluate_one(
     counted = [
         s or (not modes_need_success and m >= 0) for m, s in zip(modes, successes, strict=True)
     ]
-    success_modes = [m for m, c in zip(modes, counted, strict=True) if c]
+    counted_modes = [m for m, c in zip(modes, counted, strict=True) if c]
     counts = [0] * num_modes
-    for m in success_modes:
+    for m in counted_modes:
         if 0 <= m < num_modes:
             counts[m] += 1
     entropy = entropy_c = None
     if num_modes >= 2:
-        entropy = behaviour_entropy(success_modes, num_modes)
+        entropy = behaviour_entropy(counted_modes, num_modes)
         if rollouts_per_context > 1:  # one rollout per context: conditional entropy is 0
             contexts = [r["context"] for r, c in zip(rollouts, counted, strict=True) if c]
-            entropy_c = conditional_behaviour_entropy(success_modes, contexts, num_modes)
+            entropy_c = conditional_behaviour_entropy(counted_modes, contexts, num_modes)
     lat_med = lat_p95 = None
     if policy_obj is not None:
         lat_med, lat_p95 = measure_latency(policy_obj, rollouts[0]["obs"][0])
@@ -333,7 +333,7 @@ def _evaluate_one(
         entropy=entropy,
         entropy_conditional=entropy_c,
         mode_counts=counts,
-        undetermined_successes=sum(1 for m in success_modes if m < 0),
+        undetermined_successes=sum(1 for m in counted_modes if m < 0),
         episode_length_mean=float(np.mean([r["length"] for r in rollouts])),
         latency_ms_median=lat_med,
         latency_ms_p95=lat_p95,

@@ -161,13 +161,7 @@ class KitchenEnv(gym.Env):
         self.render_mode = render_mode
         self.width, self.height = int(width), int(height)
         self.success_tasks = min(SUCCESS_TASKS, len(self.tasks))
-        self._kitchen = _wrapped_class()(
-            tasks_to_complete=list(self.tasks),
-            terminate_on_tasks_completed=False,
-            render_mode=render_mode,
-            width=self.width,
-            height=self.height,
-        )
+        self._kitchen = self._make_wrapped()
         self._robot = self._kitchen.robot_env
         self._init_qpos = np.array(self._robot.init_qpos, dtype=np.float64)
         self.dt = float(self._robot.dt)
@@ -232,6 +226,16 @@ class KitchenEnv(gym.Env):
         self._kitchen.close()
 
     # -- helpers ----------------------------------------------------------------------------
+    def _make_wrapped(self):
+        """A fresh wrapped ``FrankaKitchen-v1`` with this env's tasks and rendering settings."""
+        return _wrapped_class()(
+            tasks_to_complete=list(self.tasks),
+            terminate_on_tasks_completed=False,
+            render_mode=self.render_mode,
+            width=self.width,
+            height=self.height,
+        )
+
     def _validate_action(self, action: Any) -> np.ndarray:
         """``action`` as float64 [9], or ``ValueError`` before the simulator is touched."""
         shape = np.shape(action)
@@ -273,13 +277,7 @@ class KitchenEnv(gym.Env):
     def __setstate__(self, state: dict[str, Any]) -> None:
         sim = state.pop("_sim")
         self.__dict__.update(state)
-        self._kitchen = _wrapped_class()(
-            tasks_to_complete=list(self.tasks),
-            terminate_on_tasks_completed=False,
-            render_mode=self.render_mode,
-            width=self.width,
-            height=self.height,
-        )
+        self._kitchen = self._make_wrapped()
         self._robot = k = self._kitchen.robot_env
         k.init_qpos = self._init_qpos.copy()
         spec = mujoco.mjtState.mjSTATE_INTEGRATION
