@@ -4,6 +4,9 @@ Reports (DESIGN.md lessons: the posterior decodes well, prior samples did not):
 - chunk error of one-step chunks decoded from *posterior* latents vs from *prior* samples, each
   against the nearest demonstrated chunk among windows with nearby states (multi-modal data has
   several right answers per state, so "nearest demo chunk" is the fair reference);
+- the noise sensitivity of one-step decoding: the spread of chunks decoded for the same state
+  and posterior latent from ``NOISE_DRAWS`` noise draws (a committed expert's chunk does not
+  depend on ``a_0``; where it does, the noise, not the latent, picks the behaviour);
 - latent statistics (code usage and perplexity, or per-dimension spread and KL to N(0, I));
 - gate argmax histogram and soft usage, from posterior and from prior latents;
 - alignment with ground-truth modes: normalised mutual information between the argmax expert
@@ -20,6 +23,9 @@ from typing import Any
 import numpy as np
 
 from evaluation.metrics import mutual_information, normalised_mutual_information
+
+#: Noise draws per window for ``decode_noise_spread_posterior``.
+NOISE_DRAWS = 8
 
 
 def _nearest_chunk_error(
@@ -126,6 +132,15 @@ def diagnose(
             n_act(dec[:, lo:hi]), q_states, ref_states, ref_chunks, neighbours
         )
         report[f"chunk_error_{name}_decode"] = _summary(err)
+
+    # Noise sensitivity: the same state and latent decoded from several noise draws. A
+    # committed expert gives one chunk whatever a_0 is; a large spread means the noise, not
+    # the latent, decides (part of) the behaviour - one-step averaging inside an expert.
+    draws = np.stack(
+        [n_act(policy.decode(obs, z_post, generator=gen).numpy()) for _ in range(NOISE_DRAWS)]
+    )
+    spread = np.sqrt(((draws - draws.mean(0)) ** 2).mean(-1)).mean(0)
+    report["decode_noise_spread_posterior"] = _summary(spread)
 
     # Latent statistics.
     post = policy.posterior(obs, act)

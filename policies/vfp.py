@@ -25,6 +25,14 @@ the posterior learns to predict that expert and the prior learns the posterior (
 docstring; this made the experts follow the demos' decisions on Avoiding, where ``"gate"`` did
 not). ``"gate"``: the loss below, with the gate of a posterior sample routing the chunk.
 
+Each expert outputs the clean chunk (``prediction="sample"``, default): ``f_i(a_t, t, s)``,
+whose velocity is ``(f_i - a_t) / (1 - t)``, so the one Euler step from ``t = 0`` lands on
+``f_i(a_0, 0, s)``, and its errors are on the chunk, ``||f_i - a_1||^2`` (the velocity error of
+the equations below weighted by ``(1 - t)^2``); with ``"velocity"`` the network outputs ``v_i``
+and the errors are those of the paper's equations below.
+The E step of ``"best"`` compares each expert's one-step chunk from the noise mean ``a_0 = 0``
+with the demonstrated chunk, so which expert takes a chunk does not depend on the noise draw.
+
 Loss with ``assignment="gate"`` (``L_total``, paper eq. "OT loss")::
 
     L = L_MoE + kl_weight * KL + L_prior + balance_weight * L_balance + ot_weight * OT
@@ -120,6 +128,23 @@ class VFPConfig(PolicyConfig):
     to step and each expert learned a blend of paths. Measured on Avoiding, 480 demos, 9,000
     steps, seed 0, 100 episodes: success 0.89 (entropy 0.66) vs 0.76 (0.81) at a random ``t``,
     and higher at every checkpoint from 2,000 steps on; 200 demos, 7,000 steps: 0.84 (0.78)."""
+    prediction: str = "sample"
+    """What an expert's network outputs. ``"velocity"``: ``v_i(a_t, t, s)`` directly (the paper).
+    ``"sample"``: the clean chunk ``a1_hat = f_i(a_t, t, s)``, the velocity being
+    ``(a1_hat - a_t) / (1 - t)`` - the same flow, reparameterised (as Diffusion Policy's
+    ``prediction_type="sample"``), trained on ``||a1_hat - a_1||^2``; the one Euler step from
+    ``t = 0`` lands on ``f_i(a_0, 0, s)``, which need not depend on ``a_0``. With velocity
+    outputs the one-step chunk ``a_0 + v_i(a_0, 0, s)`` is a committed expert's mean only if the
+    network cancels ``a_0`` exactly; measured on Avoiding it did not: one expert's one-step
+    chunks from the start state went left or right depending on ``a_0``."""
+    assign_from_mean: bool = True
+    """``assign_at_zero``: the E step's one-step chunks start from ``a_0 = 0`` (the noise mean)
+    instead of the sample's own ``a_0``, so the responsible expert depends on the chunk and the
+    state, not on the noise draw (with the sample's ``a_0`` an expert can take one mode for
+    some noise draws and another for others: the noise, not the latent, picks the mode)."""
+    zero_time_fraction: float = 0.0
+    """``assignment="best"``: share of training samples drawn at ``t = 0`` (the one time that
+    one-step inference uses) instead of ``t ~ U(0, 1)``."""
     wta_epsilon: float = 0.05
     """``assignment="best"``: share of the flow loss spread evenly over the non-winning experts
     (keeps every expert trained, against dead experts)."""
@@ -146,6 +171,8 @@ class VFPConfig(PolicyConfig):
         super().__post_init__()
         if self.prior not in PRIORS:
             raise ConfigError(f"prior={self.prior!r}; expected one of {PRIORS}")
+        if self.prediction not in ("velocity", "sample"):
+            raise ConfigError(f"prediction={self.prediction!r}; expected 'velocity' or 'sample'")
         if self.assignment not in ("gate", "best"):
             raise ConfigError(f"assignment={self.assignment!r}; expected 'gate' or 'best'")
         if self.assignment == "best" and self.use_moe and self.condition_experts_on_z:
@@ -321,12 +348,25 @@ class VariationalFlowPolicy(Policy):
         t0 = torch.zeros(len(a0), device=a0.device)
         cond = self._decoder_cond(s, z)
         if self.num_experts == 1:
-            return self.decoder(a0, t0, cond), torch.zeros(
-                len(a0), dtype=torch.long, device=a0.device
-            )
-        # With one code per expert the code IS the argmax expert: no gate lookup needed.
-        expert = z if self.best_assignment else self._gate_logits(z).argmax(-1)
-        return self.decoder.forward_routed(a0, t0, cond, expert), expert
+            out = self.decoder(a0, t0, cond)
+            expert = torch.zeros(len(a0), dtype=torch.long, device=a0.device)
+        else:
+            # With one code per expert the code IS the argmax expert: no gate lookup needed.
+            expert = z if self.best_assignment else self._gate_logits(z).argmax(-1)
+            out = self.decoder.forward_routed(a0, t0, cond, expert)
+        return self._to_velocity(out, a0, t0), expert
+
+    def _to_velocity(self, out: Tensor, a_t: Tensor, t: Tensor) -> Tensor:
+        """The decoder's output as a velocity (``prediction="sample"``: from the clean chunk)."""
+        if self.config.prediction == "velocity":
+            return out
+        return (out - a_t) / (1 - t).clamp_min(1e-3).view(-1, *([1] * (a_t.dim() - 1)))
+
+    def _flow_error(self, out: Tensor, a0: Tensor, a1: Tensor) -> Tensor:
+        """Per-sample flow-matching error ``[..., B]`` of decoder outputs ``out [..., B, H, A]``:
+        on the velocity ``a_1 - a_0``, or (``prediction="sample"``) on the clean chunk."""
+        target = a1 - a0 if self.config.prediction == "velocity" else a1
+        return (out - target).square().flatten(-2).mean(-1)
 
     # ---- training -------------------------------------------------------------------------
 
@@ -360,18 +400,17 @@ class VariationalFlowPolicy(Policy):
         a0 = torch.randn_like(a1)
         t = torch.rand(len(a1), device=a1.device)
         a_t = a0 + t[:, None, None] * (a1 - a0)
-        v_star = a1 - a0
         cond = self._decoder_cond(s, z)
         if self.num_experts > 1:
             g = (self._gate_logits(z) / cfg.gate_temperature).softmax(-1)  # [B, K]
             g_used = _straight_through(g) if cfg.gate_straight_through else g
             v = self.decoder(a_t, t * TIME_SCALE, cond)  # all experts: [K, B, H, A]
-            err = (v - v_star).square().flatten(2).mean(-1)  # [K, B]
+            err = self._flow_error(v, a0, a1)  # [K, B]
             loss_fm = (g_used.t() * err).sum(0).mean()  # L_MoE
             balance = _kl_to_uniform(g.mean(0)) + code_balance
             gate_max = g.max(-1).values.mean()
         else:
-            loss_fm = F.mse_loss(self.decoder(a_t, t * TIME_SCALE, cond), v_star)
+            loss_fm = self._flow_error(self.decoder(a_t, t * TIME_SCALE, cond), a0, a1).mean()
             balance, gate_max = code_balance, a1.new_ones(())
 
         loss_ot = self._ot_loss(s, a1) if cfg.use_ot and cfg.ot_weight > 0 else zero
@@ -398,13 +437,16 @@ class VariationalFlowPolicy(Policy):
         k = self.num_experts
         a0 = torch.randn_like(a1)
         t = torch.rand(len(a1), device=a1.device)
+        if cfg.zero_time_fraction > 0:  # the inference time t = 0, trained more often
+            t = torch.where(torch.rand_like(t) < cfg.zero_time_fraction, 0.0, t)
         a_t = a0 + t[:, None, None] * (a1 - a0)
         v = self.decoder(a_t, t * TIME_SCALE, s)  # all experts: [K, B, H, A]
-        err = (v - (a1 - a0)).square().flatten(2).mean(-1)  # [K, B]
+        err = self._flow_error(v, a0, a1)  # [K, B]
         if cfg.assign_at_zero:
             with torch.no_grad():  # E step on the inference path: one-step chunks from a0
-                v0 = self.decoder(a0, torch.zeros_like(t), s)
-                best = (v0 - (a1 - a0)).square().flatten(2).mean(-1).argmin(0)
+                e0 = torch.zeros_like(a0) if cfg.assign_from_mean else a0
+                cost = self._flow_error(self.decoder(e0, torch.zeros_like(t), s), e0, a1)
+                best = cost.argmin(0)
         else:
             best = err.detach().argmin(0)  # E step: the responsible expert per chunk
         weight = F.one_hot(best, k).to(err.dtype) * (1 - cfg.wta_epsilon) + cfg.wta_epsilon / k
@@ -437,7 +479,7 @@ class VariationalFlowPolicy(Policy):
         z = self._prior_sample(s_n, differentiable=True)
         a0 = torch.randn_like(a_n)
         t0 = torch.zeros(n, device=a1.device)
-        v = self.decoder(a0, t0, self._decoder_cond(s_n, z))
+        v = self._to_velocity(self.decoder(a0, t0, self._decoder_cond(s_n, z)), a0, t0)
         if self.best_assignment:  # z is a straight-through one-hot over the experts
             v = torch.einsum("bk,kbha->bha", z, v)
         elif self.num_experts > 1:  # the argmax expert forward, gate/prior gradients backward

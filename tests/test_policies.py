@@ -137,8 +137,22 @@ def test_same_seed_same_weights_on_cpu(name):
         dict(num_experts=1),
         dict(use_ot=False, num_experts=3),
         dict(assign_at_zero=False),
+        dict(prediction="velocity"),
+        dict(assign_from_mean=False),
+        dict(prediction="velocity", assignment="gate"),
     ],
-    ids=["gate", "soft-gate", "diffusion-prior", "no-moe", "k1", "no-ot-k3", "assign-random-t"],
+    ids=[
+        "gate",
+        "soft-gate",
+        "diffusion-prior",
+        "no-moe",
+        "k1",
+        "no-ot-k3",
+        "assign-random-t",
+        "velocity",
+        "assign-from-noise-draw",
+        "velocity-gate",
+    ],  # fmt: skip
 )
 def test_vfp_variants_train_and_act(variant):
     """Every switch the ablations use builds, trains and acts (one expert, one step)."""
@@ -238,6 +252,8 @@ def test_unknown_names_and_fields_are_named():
         policies.make_policy("dp", obs_dim=4, action_dim=2, preset="big")
     with pytest.raises(policies.ConfigError, match=r"\['num_experts'\].*'dp'"):
         policies.make_policy("dp", obs_dim=4, action_dim=2, num_experts=3)
+    with pytest.raises(policies.ConfigError, match="prediction='eps'; expected 'velocity'"):
+        tiny("vfp", prediction="eps")
     with pytest.raises(policies.ConfigError, match="prior='gauss'"):
         policies.make_policy("vfp", obs_dim=4, action_dim=2, prior="gauss")
     with pytest.raises(policies.ConfigError, match="exceeds horizon"):
@@ -358,5 +374,8 @@ def test_diagnostics_on_the_bimodal_toy():
     prior = report["chunk_error_prior_vs_own_chunk"]["mean"]
     assert post < 0.5 * prior, (post, prior)
     assert report["alignment"]["mi_expert_mode_bits"] > 0.8, report["alignment"]
+    # committed experts: the noise draw moves a chunk far less than the modes' distance (1.6)
+    assert report["decode_noise_spread_posterior"]["mean"] < 0.1, report
+    assert report["decode_noise_spread_posterior"]["mean"] >= 0
     assert report["latent"]["kind"] == "categorical"
     assert sum(report["gate"]["argmax_hist_posterior"]) == pytest.approx(1.0, abs=1e-3)
