@@ -18,7 +18,7 @@ import gymnasium as gym
 import numpy as np
 from tqdm.auto import tqdm
 
-import vfp_envs  # noqa: F401  (registers the vfp/ ids)
+import vfp_envs  # registers the vfp/ ids
 from demos.experts import make_expert
 from demos.rollout import Episode, run_expert_episode
 
@@ -28,10 +28,15 @@ PARALLEL_MIN_EPISODES = 400
 
 def default_dataset_id(env_id: str, env_kwargs: dict | None = None) -> str:
     """``vfp/Avoiding-v0`` -> ``vfp/avoiding/scripted-v0``; Sorting carries its number of
-    boxes: ``vfp/Sorting-v0`` (``num_boxes=6``) -> ``vfp/sorting-6/scripted-v0`` (default 4)."""
+    boxes: ``vfp/Sorting-v0`` (``num_boxes=6``) -> ``vfp/sorting-6/scripted-v0`` (default 4),
+    Meta-World its task: ``Meta-World/MT1`` or ``vfp/MetaWorld-v0`` (``env_name=hammer``) ->
+    ``vfp/metaworld-hammer/scripted-v0``."""
+    env_id, env_kwargs = vfp_envs.resolve_env(env_id, env_kwargs)
     name = env_id.split("/")[-1].rsplit("-v", 1)[0].lower()
     if name == "sorting":
-        name += f"-{int((env_kwargs or {}).get('num_boxes', 4))}"
+        name += f"-{int(env_kwargs.get('num_boxes', 4))}"
+    if env_id == vfp_envs.METAWORLD_ENV_ID:
+        name += f"-{env_kwargs['env_name']}"
     return f"vfp/{name}/scripted-v0"
 
 
@@ -65,8 +70,11 @@ class GenerationSummary:
         ]
         if self.min_clearance is not None:
             lines.append(f"minimum obstacle clearance over the dataset: {self.min_clearance:.4f} m")
-        present = sum(1 for c in self.mode_counts.values() if c > 0)
-        lines.append(f"modes present: {present} of {len(self.mode_names)}")
+        present = sum(1 for m, c in self.mode_counts.items() if m >= 0 and c > 0)
+        if self.mode_names:
+            lines.append(f"modes present: {present} of {len(self.mode_names)}")
+        else:
+            lines.append("modes: none defined for this task")
         for mode, count in sorted(self.mode_counts.items()):
             name = self.mode_names[mode] if 0 <= mode < len(self.mode_names) else "undetermined"
             lines.append(f"  mode {mode:3d} {name:24s} {count}")
@@ -112,7 +120,7 @@ def collect_episodes(
     """Roll out the expert until ``n_episodes`` succeeded; return (kept, dropped count)."""
     if n_episodes <= 0:
         raise ValueError(f"n_episodes must be a positive number of episodes, got {n_episodes}")
-    env_kwargs = dict(env_kwargs or {})
+    env_id, env_kwargs = vfp_envs.resolve_env(env_id, env_kwargs)
     gym.make(env_id, **env_kwargs).close()  # bad arguments fail here, before any work
     expert = make_expert(env_id, env_kwargs)
     if mode is not None:
@@ -222,10 +230,12 @@ def write_dataset(
                 dataset_id=dataset_id,
                 buffer=buffers,
                 env=_env_spec(env_id, env_kwargs),
-                algorithm_name=f"scripted expert ({make_expert(env_id).__class__.__name__})",
+                algorithm_name=(
+                    f"scripted expert ({make_expert(env_id, env_kwargs).__class__.__name__})"
+                ),
                 author="vfp-suite",
                 description=(
-                    f"Scripted multi-modal demonstrations of {env_id}; step infos carry the "
+                    f"Scripted demonstrations of {env_id} {env_kwargs or ''}; step infos carry the "
                     "env's 'mode' (-1 until determined) and the expert's 'demo_mode'."
                 ),
             )
@@ -291,8 +301,8 @@ def generate_dataset(
 ) -> GenerationSummary:
     """Roll out the scripted expert of ``env_id`` (made with ``env_kwargs``) and write a Minari
     dataset; see the CLI ``vfp demos generate``. Returns a summary (kept/dropped, mode
-    histogram, location)."""
-    env_kwargs = dict(env_kwargs or {})
+    histogram, location). ``Meta-World/MT1`` is resolved to ``vfp/MetaWorld-v0``."""
+    env_id, env_kwargs = vfp_envs.resolve_env(env_id, env_kwargs)
     dataset_id = dataset_id or default_dataset_id(env_id, env_kwargs)
     _check_dataset_id(dataset_id)
     if dataset_path(dataset_id).exists() and not overwrite:

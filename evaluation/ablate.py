@@ -24,6 +24,8 @@ def ablation_variants(num_experts=(1, 2, 4, 8), ot_weights=(0.01, 0.1, 1.0)) -> 
         # This project's design choices, each undone on its own.
         "gate routing": {"assignment": "gate"},
         "assign at random t": {"assign_at_zero": False},
+        "assign from noise draw": {"assign_from_mean": False},
+        "velocity prediction": {"prediction": "velocity"},
         "prior T=1": {"prior_temperature": 1.0},
     }
     for k in num_experts:
@@ -43,15 +45,20 @@ def ablate(
     variants: dict[str, dict] | None = None,
     seed: int = 0,
     progress: bool = True,
+    env_kwargs: dict | None = None,
 ) -> dict[str, EvalResult]:
     """Train every variant with the quickstart budget (or ``train_steps``), evaluate all on
-    the same seeds, print one table and write ``ablation.json`` and ``ablation.png``."""
+    the same seeds, print one table and write ``ablation.json`` and ``ablation.png``.
+    ``env_kwargs`` are the env's arguments (demos and rollouts)."""
+    import vfp_envs
+
+    env_id, env_kwargs = vfp_envs.resolve_env(env_id, env_kwargs)
     proto = PROTOCOLS["quickstart"]
     steps = train_steps or proto.steps_for("vfp")
     episodes = n_episodes or proto.n_eval_episodes
     out = Path(out)
     variants = variants or ablation_variants()
-    dataset_id = ensure_dataset(env_id, None, proto)
+    dataset_id = ensure_dataset(env_id, None, proto, env_kwargs)
     start = time.perf_counter()
     results: dict[str, EvalResult] = {}
     dataset = None
@@ -64,7 +71,7 @@ def ablate(
         )  # fmt: skip
         results[label] = evaluate(
             str(ckpt), env_id, n_episodes=episodes, seed=proto.eval_seed, progress=progress,
-            name=label,
+            name=label, env_kwargs=env_kwargs,
         )  # fmt: skip
         print(results[label].summary())
     table = format_ablation(results)
@@ -73,6 +80,7 @@ def ablate(
     plot = plot_ablation(results, out / "ablation.png", f"{env_id}: VFP ablations ({steps} steps)")
     record = {
         "env_id": env_id,
+        "env_kwargs": env_kwargs,
         "train_steps": steps,
         "n_episodes": episodes,
         "eval_seed": proto.eval_seed,

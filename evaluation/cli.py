@@ -104,12 +104,34 @@ def _overrides(pairs: list[str] | None) -> dict:
     return _env_kwargs(pairs)
 
 
+def _train_dataset(args: argparse.Namespace) -> str:
+    """``--dataset``, or the default dataset of ``--env`` (+ ``--env-kwargs``)."""
+    import demos
+
+    if args.dataset is not None:
+        if args.env is not None:
+            raise ValueError("give --dataset or --env (its default dataset), not both")
+        return args.dataset
+    if args.env is None:
+        raise ValueError("give --dataset <Minari id>, or --env <env id> [--env-kwargs ...]")
+    dataset_id = demos.default_dataset_id(args.env, _env_kwargs(args.env_kwargs))
+    if not demos.dataset_path(dataset_id).exists():
+        kwargs = " ".join(args.env_kwargs or [])
+        raise FileNotFoundError(
+            f"{args.env}'s default dataset {dataset_id!r} does not exist under "
+            f"{demos.datasets_root()}; create it with `vfp demos generate {args.env}"
+            + (f" --env-kwargs {kwargs}" if kwargs else "")
+            + "`"
+        )
+    return dataset_id
+
+
 def cmd_train(args: argparse.Namespace) -> int:
     from evaluation.compare import train_policy
 
     policy, _ = train_policy(
         args.policy,
-        args.dataset,
+        _train_dataset(args),
         args.out,
         steps=args.steps,
         seed=args.seed,
@@ -146,6 +168,9 @@ def cmd_eval(args: argparse.Namespace) -> int:
 def cmd_compare(args: argparse.Namespace) -> int:
     from evaluation.compare import compare
 
+    policy_names = [p.strip() for p in args.policies.split(",") if p.strip()]
+    if args.suite is not None:
+        return _compare_suite(args, policy_names)
     checkpoints = {}
     for item in args.checkpoints or []:
         if "=" not in item:
@@ -153,8 +178,8 @@ def cmd_compare(args: argparse.Namespace) -> int:
         name, dirs = item.split("=", 1)
         checkpoints[name] = dirs.split(",")
     compare(
-        env_id=args.env,
-        policies=[p.strip() for p in args.policies.split(",") if p.strip()],
+        env_id=args.env or "vfp/Avoiding-v0",
+        policies=policy_names,
         protocol=args.protocol,
         train_seeds=args.train_seeds,
         train_steps=args.train_steps,
@@ -168,6 +193,25 @@ def cmd_compare(args: argparse.Namespace) -> int:
         env_kwargs=_env_kwargs(args.env_kwargs),
         rollouts_per_context=args.rollouts_per_context,
     )
+    return 0
+
+
+def _compare_suite(args: argparse.Namespace, policy_names: list[str]) -> int:
+    from evaluation.suite import compare_suite
+
+    for flag, value in (
+        ("--env", args.env), ("--env-kwargs", args.env_kwargs), ("--dataset", args.dataset),
+        ("--checkpoints", args.checkpoints), ("--video", args.video or None),
+    ):  # fmt: skip
+        if value is not None:
+            raise ValueError(f"{flag} cannot be given with --suite: each task sets its own")
+    out = args.out if args.out != Path("runs/compare") else Path("runs") / args.suite
+    compare_suite(
+        args.suite, policies=policy_names, out=out, protocol=args.protocol,
+        train_seeds=args.train_seeds, train_steps=args.train_steps, preset=args.preset,
+        n_episodes=args.episodes, device=args.device,
+        rollouts_per_context=args.rollouts_per_context,
+    )  # fmt: skip
     return 0
 
 
@@ -192,7 +236,10 @@ def cmd_diagnose(args: argparse.Namespace) -> int:
 def cmd_ablate(args: argparse.Namespace) -> int:
     from evaluation.ablate import ablate
 
-    ablate(args.env, out=args.out, train_steps=args.train_steps, n_episodes=args.episodes)
+    ablate(
+        args.env, out=args.out, train_steps=args.train_steps, n_episodes=args.episodes,
+        env_kwargs=_env_kwargs(args.env_kwargs),
+    )  # fmt: skip
     return 0
 
 
@@ -201,6 +248,16 @@ def cmd_quickstart(args: argparse.Namespace) -> int:
 
     quickstart(out=args.out, train_steps=args.train_steps, n_episodes=args.episodes)
     return 0
+
+
+ENV_KWARGS_HELP = (
+    "the env's arguments, e.g. num_boxes=6 (Sorting) or env_name=hammer (Meta-World/MT1 or "
+    "vfp/MetaWorld-v0); values are read as JSON when they parse"
+)
+
+
+def _add_env_kwargs(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--env-kwargs", nargs="*", metavar="KEY=VALUE", help=ENV_KWARGS_HELP)
 
 
 CONTEXT_HELP = (
@@ -226,7 +283,7 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--dataset-id", default=None, help="default vfp/<task>/scripted-v0")
     g.add_argument("--overwrite", action="store_true", help="replace an existing dataset")
     g.add_argument("--workers", type=int, default=None, help="processes (default: auto)")
-    g.add_argument("--env-kwargs", nargs="*", metavar="KEY=VALUE", help="e.g. num_boxes=6")
+    _add_env_kwargs(g)
     g.set_defaults(func=cmd_demos_generate)
     pl = demos_sub.add_parser("plot", help="PNG of all demo trajectories over the task map")
     pl.add_argument("dataset_id")
@@ -241,12 +298,14 @@ def build_parser() -> argparse.ArgumentParser:
     v.add_argument("--out", type=Path, default=None, help="default runs/videos/<env>.mp4")
     v.add_argument("--size", type=int, default=320, help="frame width and height, pixels")
     v.add_argument("--frame-every", type=int, default=2, help="keep every n-th frame")
-    v.add_argument("--env-kwargs", nargs="*", metavar="KEY=VALUE", help="e.g. num_boxes=6")
+    _add_env_kwargs(v)
     v.set_defaults(func=cmd_demos_video)
 
     t = sub.add_parser("train", help="train one policy on a Minari dataset")
     t.add_argument("--policy", required=True, help="dp | fp | fm | vfp")
-    t.add_argument("--dataset", required=True, help="Minari dataset id")
+    t.add_argument("--dataset", default=None, help="Minari dataset id")
+    t.add_argument("--env", default=None, help="instead of --dataset: the env's default dataset")
+    _add_env_kwargs(t)
     t.add_argument("--preset", default="d3il", help="d3il | paper")
     t.add_argument("--steps", type=int, default=6000)
     t.add_argument("--batch-size", type=int, default=256)
@@ -264,25 +323,33 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--episodes", type=int, default=100)
     e.add_argument("--seed", type=int, default=10_000, help="evaluation seed (shared)")
     e.add_argument("--num-envs", type=int, default=None)
-    e.add_argument("--env-kwargs", nargs="*", metavar="KEY=VALUE", help="e.g. num_boxes=6")
+    _add_env_kwargs(e)
     e.add_argument("--rollouts-per-context", type=int, default=1, help=CONTEXT_HELP)
     e.add_argument("--out", type=Path, default=None, help="JSON path (default CKPT/eval.json)")
     e.set_defaults(func=cmd_eval)
 
     c = sub.add_parser("compare", help="train and compare policies on the same seeds")
-    c.add_argument("--env", default="vfp/Avoiding-v0")
+    c.add_argument("--env", default=None, help="default vfp/Avoiding-v0")
+    c.add_argument(
+        "--suite", default=None,
+        help="instead of --env: every task of a Meta-World group, one table per group "
+        "(metaworld-easy | metaworld-medium | metaworld-hard | metaworld-very-hard | metaworld)",
+    )  # fmt: skip
     c.add_argument("--policies", default="dp,fp,vfp")
-    c.add_argument("--protocol", default="quickstart", help="quickstart | paper")
+    c.add_argument(
+        "--protocol", default=None,
+        help="quickstart | paper | metaworld (default: metaworld for Meta-World, else quickstart)",
+    )  # fmt: skip
     c.add_argument("--train-seeds", type=int, default=None)
     c.add_argument("--train-steps", type=int, default=None)
     c.add_argument("--checkpoints", nargs="*", metavar="POLICY=DIR[,DIR]")
     c.add_argument("--video", action="store_true", help="write a short mp4 per policy")
-    c.add_argument("--out", type=Path, default=Path("runs/compare"))
+    c.add_argument("--out", type=Path, default=Path("runs/compare"), help="(suite: runs/SUITE)")
     c.add_argument("--preset", default="d3il")
     c.add_argument("--dataset", default=None, help="default vfp/<task>/scripted-v0")
     c.add_argument("--episodes", type=int, default=None, help="evaluation rollouts")
     c.add_argument("--device", default=None)
-    c.add_argument("--env-kwargs", nargs="*", metavar="KEY=VALUE", help="e.g. num_boxes=6")
+    _add_env_kwargs(c)
     c.add_argument("--rollouts-per-context", type=int, default=None, help=CONTEXT_HELP)
     c.set_defaults(func=cmd_compare)
 
@@ -296,6 +363,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     a = sub.add_parser("ablate", help="VFP ablations: OT, MoE, K, OT weight (paper Fig. 5)")
     a.add_argument("--env", default="vfp/Avoiding-v0")
+    _add_env_kwargs(a)
     a.add_argument("--out", type=Path, default=Path("runs/ablate"))
     a.add_argument("--train-steps", type=int, default=None)
     a.add_argument("--episodes", type=int, default=None)

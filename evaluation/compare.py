@@ -45,14 +45,22 @@ PROTOCOLS = {
     "quickstart": Protocol("quickstart", n_demos=200, train_steps=12000, train_seeds=1,
                            n_eval_episodes=100, policy_steps={"fp": 8000, "vfp": 7000}),
     # D3IL-like: more data, 3 training seeds, 480 evaluation rollouts; <= 60 min on 2 cores.
-    # Not yet measured end to end; estimated ~55 min on 2 cores from the quickstart's step times.
+    # Measured end to end: 73.8 min on 2 cores for dp, fp, vfp and fm (README).
     "paper": Protocol("paper", n_demos=480, train_steps=16000, train_seeds=3,
                       n_eval_episodes=480, policy_steps={"fp": 10000, "vfp": 9000}),
+    # Meta-World (DP3 / FlowPolicy: 10 expert demos per task, 20 evaluation episodes), with
+    # half the quickstart's steps per policy (the same 12 : 8 : 7 split) so that a group of
+    # tasks fits a CPU session. Not the papers' budget (3,000 epochs, 3 seeds, on a GPU).
+    "metaworld": Protocol("metaworld", n_demos=10, train_steps=6000, train_seeds=1,
+                          n_eval_episodes=20, policy_steps={"fp": 4000, "vfp": 3500}),
 }  # fmt: skip
 
 #: Rollouts per start context ``vfp compare`` uses by default, per task with random starts
 #: (D3IL's context-conditional entropy; Avoiding's start is fixed).
 CONTEXT_ROLLOUTS = {"vfp/Pushing-v0": 4, "vfp/Sorting-v0": 4}
+
+#: Protocol ``vfp compare`` uses when none is given, per env id (else ``"quickstart"``).
+DEFAULT_PROTOCOLS = {"vfp/MetaWorld-v0": "metaworld"}
 
 POLICY_LABELS = {"dp": "DP", "fp": "FlowPolicy", "fm": "FM", "vfp": "VFP"}
 
@@ -166,6 +174,8 @@ def format_table(results: dict[str, EvalResult], return_label: str | None = None
         )
         params = "-" if r.active_parameters is None else f"{r.active_parameters / 1e6:.2f} M"
         modes = f"{sum(1 for c in r.mode_counts if c > 0)}/{len(r.mode_counts)}"
+        if not r.mode_counts:
+            modes = "-"  # the task defines no modes (Meta-World)
         lines.append(
             f"| {POLICY_LABELS.get(key, key)} | {nfe} | {r.success_rate:.2f}{std} | "
             + (f"{r.reward_mean:.2f} | " if return_label else "")
@@ -245,7 +255,7 @@ def write_plots(
 def compare(
     env_id: str = "vfp/Avoiding-v0",
     policies: Sequence[str] = ("dp", "fp", "vfp"),
-    protocol: str | Protocol = "quickstart",
+    protocol: str | Protocol | None = None,
     train_seeds: int | None = None,
     train_steps: int | None = None,
     checkpoints: dict[str, list[str]] | None = None,
@@ -266,12 +276,18 @@ def compare(
     ``env_kwargs`` are the env's arguments (e.g. Sorting's ``num_boxes``), used for the demos
     and every rollout. ``rollouts_per_context`` > 1 repeats each start context so the
     context-conditional entropy is reported (D3IL's metric for tasks with random starts);
-    by default it is the task's ``CONTEXT_ROLLOUTS`` (1 for Avoiding, whose start is fixed)."""
+    by default it is the task's ``CONTEXT_ROLLOUTS`` (1 for Avoiding, whose start is fixed).
+    ``Meta-World/MT1`` (``env_kwargs={"env_name": task}``) is resolved to ``vfp/MetaWorld-v0``;
+    :func:`compare_suite` runs a whole Meta-World group."""
     import policies as policy_zoo
+    import vfp_envs
 
-    proto = PROTOCOLS[protocol] if isinstance(protocol, str) else protocol
+    env_id, env_kwargs = vfp_envs.resolve_env(env_id, env_kwargs)
+    if protocol is None:  # the task's own budget: "metaworld" for Meta-World, else quickstart
+        protocol = DEFAULT_PROTOCOLS.get(env_id, "quickstart")
     if isinstance(protocol, str) and protocol not in PROTOCOLS:
         raise ValueError(f"unknown protocol {protocol!r}; expected one of {sorted(PROTOCOLS)}")
+    proto = PROTOCOLS[protocol] if isinstance(protocol, str) else protocol
     valid = sorted(policy_zoo.POLICY_NAMES)
     for name in policies:
         if name not in valid:
@@ -288,7 +304,6 @@ def compare(
     checkpoints = checkpoints or {}
     start = time.perf_counter()
     needs_data = any(name not in checkpoints for name in policies)
-    env_kwargs = dict(env_kwargs or {})
     if rollouts_per_context is None:
         rollouts_per_context = CONTEXT_ROLLOUTS.get(env_id, 1)
     if needs_data:

@@ -14,7 +14,7 @@ import gymnasium as gym
 import numpy as np
 from tqdm.auto import tqdm
 
-import vfp_envs  # noqa: F401  (registers the vfp/ ids)
+import vfp_envs  # registers the vfp/ ids
 from evaluation.metrics import behaviour_entropy, conditional_behaviour_entropy, wilson_interval
 
 
@@ -207,12 +207,14 @@ def evaluate(
     from ``seed`` too. ``rollouts_per_context > 1`` repeats each start context for D3IL's
     conditional entropy. Works for any registered id with flat Box spaces; tasks without modes
     report ``entropy = None``. ``policy="expert"`` evaluates the task's scripted expert.
+    ``Meta-World/MT1`` (``env_kwargs={"env_name": task}``) is resolved to ``vfp/MetaWorld-v0``.
     """
     if n_episodes <= 0:
         raise ValueError(f"n_episodes must be positive, got {n_episodes}")
     import torch
 
     torch.set_flush_denormal(True)  # denormals slow CPU inference many-fold; no effect on GPU
+    env_id, env_kwargs = vfp_envs.resolve_env(env_id, env_kwargs)
     if env_id not in gym.registry:
         raise ValueError(
             f"unknown env id {env_id!r}; registered vfp ids: {sorted(vfp_envs.ENV_IDS)} "

@@ -8,7 +8,7 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 
-import vfp_envs  # noqa: F401
+import vfp_envs
 
 
 def record_video(
@@ -23,7 +23,8 @@ def record_video(
 ) -> Path:
     """Roll out ``agent`` (``reset(mask)`` / ``act(obs[1, D])``) for a few episodes and write
     their frames, one episode after the other, to ``path``. Episode ``j`` uses ``seed + j``."""
-    env = gym.make(env_id, render_mode="rgb_array", width=size, height=size, **(env_kwargs or {}))
+    env_id, env_kwargs = vfp_envs.resolve_env(env_id, env_kwargs)
+    env = gym.make(env_id, render_mode="rgb_array", width=size, height=size, **env_kwargs)
     fps = max(1, int(env.metadata.get("render_fps", 30)) // frame_every)
     frames: list[np.ndarray] = []
     try:

@@ -25,6 +25,29 @@ def load_model(asset_name: str) -> mujoco.MjModel:
         return mujoco.MjModel.from_xml_path(str(file))
 
 
+def check_render_mode(render_mode: str | None, supported: list[str]) -> None:
+    """``ValueError`` unless ``render_mode`` is ``None`` or one of ``supported``."""
+    if render_mode is not None and render_mode not in supported:
+        raise ValueError(
+            f"render_mode={render_mode!r} is not supported; expected one of {supported} or None"
+        )
+
+
+def validated_action(action: Any, space: gym.spaces.Box, owner: str) -> np.ndarray:
+    """``action`` as a float64 array of ``space``'s shape, or ``ValueError`` naming the
+    expected shape (wrong shape) or the values (NaN / inf) - before any simulator is touched.
+    ``owner`` names the env in the message."""
+    shape = np.shape(action)
+    if shape != space.shape:
+        raise ValueError(
+            f"action has shape {shape}; expected {space.shape} ({owner} action space {space})"
+        )
+    values = np.asarray(action, dtype=np.float64)
+    if not np.isfinite(values).all():
+        raise ValueError(f"action {values.tolist()} contains NaN or inf; the state was not changed")
+    return values
+
+
 class MujocoTaskEnv(gym.Env):
     """Base class of the suite's MuJoCo tasks: model, stepping, validation and rendering.
 
@@ -57,11 +80,7 @@ class MujocoTaskEnv(gym.Env):
         height: int = 480,
         camera: str = "top",
     ) -> None:
-        if render_mode is not None and render_mode not in self.metadata["render_modes"]:
-            raise ValueError(
-                f"render_mode={render_mode!r} is not supported; expected one of "
-                f"{self.metadata['render_modes']} or None"
-            )
+        check_render_mode(render_mode, self.metadata["render_modes"])
         self.model = asset if isinstance(asset, mujoco.MjModel) else load_model(asset)
         self.data = mujoco.MjData(self.model)
         # Cached views: attribute access on MjData builds a new array each time.

@@ -11,6 +11,8 @@ import mujoco
 import numpy as np
 from gymnasium import spaces
 
+from vfp_envs.base import check_render_mode, validated_action
+
 #: The seven tasks, in the fixed order that defines task (and mode) indices.
 TASKS = (
     "microwave",
@@ -152,11 +154,7 @@ class KitchenEnv(gym.Env):
                 f"tasks={list(tasks)!r} is not a non-empty set of Kitchen tasks "
                 f"(unknown: {unknown}); expected distinct names among {list(TASKS)}"
             )
-        if render_mode is not None and render_mode not in self.metadata["render_modes"]:
-            raise ValueError(
-                f"render_mode={render_mode!r} is not supported; expected one of "
-                f"{self.metadata['render_modes']} or None"
-            )
+        check_render_mode(render_mode, self.metadata["render_modes"])
         self.tasks = tuple(t for t in TASKS if t in tasks)
         self.render_mode = render_mode
         self.width, self.height = int(width), int(height)
@@ -238,18 +236,7 @@ class KitchenEnv(gym.Env):
 
     def _validate_action(self, action: Any) -> np.ndarray:
         """``action`` as float64 [9], or ``ValueError`` before the simulator is touched."""
-        shape = np.shape(action)
-        if shape != self.action_space.shape:
-            raise ValueError(
-                f"action has shape {shape}; expected {self.action_space.shape} (KitchenEnv "
-                f"action space {self.action_space})"
-            )
-        values = np.asarray(action, dtype=np.float64)
-        if not np.isfinite(values).all():
-            raise ValueError(
-                f"action {values.tolist()} contains NaN or inf; the state was not changed"
-            )
-        return values
+        return validated_action(action, self.action_space, "KitchenEnv")
 
     def _get_info(self) -> dict[str, Any]:
         order = tuple(self._order)
