@@ -148,3 +148,40 @@ def test_sorting_dataset_records_num_boxes(minari_root):
     env.close()
     ds = demos.SequenceDataset(summary.dataset_id, n_obs_steps=2, horizon=16)
     assert ds[0]["obs"].shape == (2, 12)
+
+
+def test_tangent_planner_routes_around_circles_deterministically():
+    from demos.experts.pushing import GridPlanner, TangentPlanner
+
+    planner = TangentPlanner()
+    circles = np.array([[0.5, 0.0, 0.062], [0.62, 0.05, 0.062]])
+    start, goal = np.array([0.5, -0.2]), np.array([0.55, 0.2])
+    route = planner.plan(start, goal, circles)
+    np.testing.assert_allclose(route[0], start)
+    np.testing.assert_allclose(route[-1], goal)
+    assert len(route) > 2  # the straight line is blocked
+    for a, b in zip(route[:-1], route[1:], strict=True):
+        assert GridPlanner.clear(a, b, circles - [0, 0, 1e-5])
+    np.testing.assert_array_equal(route, planner.plan(start, goal, circles))
+
+
+def test_pushing_expert_pushes_each_box_without_re_approach():
+    """Re-approaches (the rod leaving the push cone and going round again) are what a policy
+    imitating the demos cannot tell from the observation: the Pushing expert makes none."""
+    env = gym.make("vfp/Pushing-v0")
+    expert = demos.make_expert("vfp/Pushing-v0")
+    for seed in range(4):
+        rng = np.random.default_rng(seed)
+        obs, _ = env.reset(seed=seed)
+        expert.reset(obs, rng, mode=seed)
+        regimes, info = [], {}
+        for _ in range(400):
+            action = expert.act(obs)
+            regimes.append((expert.pusher.index, expert.pusher.regime))
+            obs, _, terminated, truncated, info = env.step(action)
+            if terminated or truncated:
+                break
+        assert info["is_success"]
+        for prev, cur in zip(regimes[:-1], regimes[1:], strict=True):
+            assert not (prev[0] == cur[0] and prev[1] == "push" and cur[1] == "travel"), seed
+    env.close()

@@ -32,7 +32,7 @@ __all__ = [
 #: ``num_boxes``).
 _REGISTRY = {
     "vfp/Avoiding-v0": ("vfp_envs.avoiding:AvoidingEnv", 200),
-    "vfp/Pushing-v0": ("vfp_envs.pushing:PushingEnv", 400),
+    "vfp/Pushing-v0": ("vfp_envs.pushing:PushingEnv", 420),
     "vfp/Sorting-v0": ("vfp_envs.sorting:SortingEnv", None),
     "vfp/Kitchen-v0": ("vfp_envs.kitchen:KitchenEnv", 650),
 }

@@ -64,8 +64,9 @@ class PushingEnv(BoxTaskEnv):
     ## Rewards and success
     Reward is 1.0 on the step that succeeds, 0 otherwise. The episode terminates with
     ``info["is_success"] = True`` when both box centres are within 0.05 m of the two targets,
-    in either assignment. Registered with ``max_episode_steps=400`` (D3IL's limit; the scripted
-    expert needs at most ~230). A simulator instability raises ``RuntimeError``.
+    in either assignment. Registered with ``max_episode_steps=420`` (D3IL uses 400; the scripted
+    expert needs at most ~330, and the limit keeps >= 25% slack). A simulator instability
+    raises ``RuntimeError``.
 
     ## Modes
     ``info["mode"]`` is -1 until the first box comes within 0.05 m of a target, then

@@ -1,21 +1,35 @@
-"""Scripted experts of ``vfp/Pushing-v0`` and ``vfp/Sorting-v0``: one box-pushing controller.
+"""Scripted experts of ``vfp/Pushing-v0`` and ``vfp/Sorting-v0``: box-pushing controllers.
 
-The controller pushes one box at a time to a goal point, seeing only observations:
+Both controllers push one box at a time to a goal point, seeing only observations.
 
-1. **Box path**: from the box to its goal, planned (A* on a 1 cm grid, shortcut by line of
-   sight) so the box keeps ``BOX_CLEARANCES`` from the other boxes - a box shoved into another
-   is the main hazard of these tasks - and ``BOX_MARGIN`` inside the workspace (a box pushed
-   against the edge can never be reached from behind again).
-2. **Approach**: the rod goes around the boxes (``ROD_CLEARANCE`` from every box centre) to a
-   park point ``PARK_BEHIND`` behind the box on the line from the box's next waypoint through
-   it, replanning every ``REPLAN_EVERY`` steps.
-3. **Push**: the rod moves along d (box -> its waypoint) at ``PUSH_SPEED``, correcting
-   sideways toward the box's centre line plus an offset toward the side the box drifts to
-   (proportional to its sideways velocity, capped at ``DRIFT_CAP``). It re-approaches when it
-   ends up nearly level with the box, off the push line, or pushing more than
-   ``ANGLE_LIMIT`` off the push direction, and stops ``GOAL_TOLERANCE`` from the goal (a box
-   slides < 1 cm after the rod stops), then backs off. A push still unfinished after
-   ``MAX_PUSH_STEPS`` is given up.
+``FeedbackPusher`` (Pushing) makes every action a function of the last two observations, so a
+policy that sees just those can imitate it (no replan timer, phase hysteresis or back-off
+counter the policy cannot see):
+
+1. **Box route**: from the box to its goal around the other boxes (``BOX_CLEARANCES``; a box
+   shoved into another is the main hazard of these tasks) and ``BOX_MARGIN`` inside the
+   workspace, on a tangent visibility graph (``TangentPlanner``) recomputed every step; the
+   push direction d points from the box to its route ``BOX_LOOKAHEAD`` ahead.
+2. **Push** while the rod is in the cone behind the box (``CONE_ANGLE``, ``CONE_RANGE``): along
+   d at ``FEEDBACK_PUSH_SPEED``, correcting sideways toward the box's centre line
+   (``FEEDBACK_LATERAL_GAIN``; optionally plus an offset toward the side the box drifts to,
+   ``FEEDBACK_DRIFT_LEAD``), slower the farther off the line it is.
+3. **Travel** otherwise: out of any box's ``ROD_CLEARANCE`` circle radially, then along the
+   tangent route around the boxes to the park point ``PARK_BEHIND`` behind the box.
+
+A push ends ``GOAL_TOLERANCE`` from the goal, or within ``FINISH_RADIUS`` once the rod leaves
+the cone. Measured on 100 Pushing seeds (4 modes), against ``BoxPusher`` in brackets: 100%
+success (100%), 0.01 re-approaches per episode (0.81; 64% of episodes had one), mean change
+of the action direction 6.3 deg per step (13.9), 1.9% of steps turning > 45 deg (7.3%), box
+paths 8.9% longer than straight (10.1%), 262 steps per episode (196), at most 325 (240).
+
+``BoxPusher`` (Sorting) plans the box path with A* on a 1 cm grid (shortcut by line of sight)
+and keeps it while the box follows it; the rod approaches on A* routes replanned every
+``REPLAN_EVERY`` steps; it pushes along d at ``PUSH_SPEED`` with the same kind of sideways
+correction (``LATERAL_GAIN``, ``DRIFT_LEAD``, capped at ``DRIFT_CAP``), re-approaches when it
+ends up nearly level with the box, off the push line, or pushing more than ``ANGLE_LIMIT``
+off the push direction, stops ``GOAL_TOLERANCE`` from the goal (a box slides < 1 cm after the
+rod stops) and backs off. A push still unfinished after ``MAX_PUSH_STEPS`` is given up (both).
 
 The task experts choose the order (and targets) from the mode; after the planned pushes a
 final pass re-pushes any box that drifted more than ``RECHECK`` from its goal.
@@ -77,6 +91,29 @@ GOAL_TOLERANCE, RECHECK = 0.015, 0.03
 MAX_PUSH_STEPS = 300
 #: After a push the rod backs off this far before travelling on.
 BACK_OFF = 0.04
+#: Sides of the polygons the tangent planner puts around circles (15 deg turns per vertex).
+TANGENT_SIDES = 24
+#: Push cone of ``FeedbackPusher``: the rod pushes while it is within this angle of the line
+#: behind the box (degrees) and this close to the box centre (metres; the park point is
+#: 0.075 behind).
+CONE_ANGLE, CONE_RANGE = 30.0, 0.09
+#: ``FeedbackPusher``'s sideways correction (as ``LATERAL_GAIN``, ``DRIFT_LEAD``), measured on
+#: 60-100 Pushing seeds: 0.35 / 6.0 wobbled (box paths 9.6% longer than straight) and lost the
+#: box 0.78 times per episode; 0.5 / 3.0 gave 5.7% and none; 0.8 / 0 (no velocity term: the
+#: action is a function of one observation) 8.7% and none, with the smoothest actions.
+FEEDBACK_LATERAL_GAIN, FEEDBACK_DRIFT_LEAD = 0.8, 0.0
+#: ``FeedbackPusher``'s push speed, metres per step: a policy executing 8-step action chunks
+#: corrects the box once per 8 x this of push, so a slower push leaves it more corrections per
+#: centimetre before the box turns away. 0.0035 keeps the longest of 100 episodes at ~330 of
+#: the 400 steps (0.003: 369).
+FEEDBACK_PUSH_SPEED = 0.0035
+#: ``FeedbackPusher`` ends a push this close to the goal once the rod leaves the push cone (the
+#: box -> goal direction swings fast near the goal; every re-approach of the first version was
+#: 1.7-3.0 cm from the goal). Equal to ``RECHECK``, so the final pass leaves such boxes alone.
+FINISH_RADIUS = 0.03
+#: ``FeedbackPusher`` leaves a box's clearance circle radially while it is deeper inside it
+#: than this (metres) and not pushing.
+BACK_OFF_SLACK = 0.005
 #: Per-episode noise: goal jitter (m) and speed factor range.
 GOAL_JITTER, SPEED_FACTOR = 0.005, (0.85, 1.0)
 
@@ -330,11 +367,191 @@ def _unit(v: np.ndarray) -> np.ndarray:
     return v / n if n > 1e-9 else np.array([0.0, 1.0])
 
 
+class TangentPlanner:
+    """Shortest routes around circles on a visibility graph, a pure function of its input.
+
+    The nodes are the vertices of a polygon of ``TANGENT_SIDES`` sides circumscribed about
+    every circle (so the edge between neighbours never enters the circle; a route around a
+    circle follows it like an arc), plus the start and the goal; edges join every pair that
+    sees each other past all circles. Unlike A* on a grid, whose shortcut paths jump between
+    cell corners and change with the cell the rod is in, the route changes smoothly with the
+    state, so it can be recomputed at every step (no replan timer to remember)."""
+
+    def __init__(self, bounds=GRID_BOUNDS, sides: int | None = None) -> None:
+        self.bounds = bounds
+        sides = TANGENT_SIDES if sides is None else sides
+        angles = 2 * math.pi * np.arange(sides) / sides
+        self.ring = np.stack([np.cos(angles), np.sin(angles)], axis=1) / math.cos(math.pi / sides)
+
+    def plan(
+        self, start: np.ndarray, goal: np.ndarray, circles: np.ndarray, fallback: bool = True
+    ) -> np.ndarray | None:
+        """Waypoints from ``start`` to ``goal`` around ``circles`` (rows x, y, r); circles that
+        contain the start or goal are shrunk to exclude them. Without a route: the straight
+        line, or None when ``fallback`` is False."""
+        start, goal = np.asarray(start, np.float64), np.asarray(goal, np.float64)
+        circles = np.asarray(circles, dtype=np.float64).reshape(-1, 3).copy()
+        for p in (start, goal):
+            if len(circles):
+                d = np.linalg.norm(circles[:, :2] - p, axis=1)
+                circles[:, 2] = np.where(d < circles[:, 2], d - 1e-3, circles[:, 2])
+        if GridPlanner.clear(start, goal, circles):
+            return np.array([start, goal])
+        nodes = (circles[:, None, :2] + circles[:, None, 2:] * self.ring[None]).reshape(-1, 2)
+        x0, x1, y0, y1 = self.bounds
+        inside = (nodes[:, 0] >= x0) & (nodes[:, 0] <= x1) & (nodes[:, 1] >= y0)
+        inside &= nodes[:, 1] <= y1
+        dist = np.linalg.norm(nodes[:, None] - circles[None, :, :2], axis=-1)
+        nodes = nodes[inside & np.all(dist >= circles[:, 2] - 1e-9, axis=1)]
+        pts = np.vstack([start, goal, nodes])
+        seen = self._visible(pts, circles)
+        cost = np.where(seen, np.linalg.norm(pts[:, None] - pts[None], axis=-1), np.inf)
+        order = self._dijkstra(cost)
+        if order is None:
+            return np.array([start, goal]) if fallback else None
+        return pts[order]
+
+    @staticmethod
+    def _visible(pts: np.ndarray, circles: np.ndarray) -> np.ndarray:
+        """[N, N] whether segment i-j stays outside every circle (a hair's tolerance, since
+        polygon edges touch their circle)."""
+        a, ab = pts[:, None, None, :], (pts[None, :, None, :] - pts[:, None, None, :])
+        c = circles[None, None, :, :2]
+        denom = np.maximum((ab * ab).sum(-1), 1e-12)
+        t = np.clip(((c - a) * ab).sum(-1) / denom, 0.0, 1.0)
+        gap = np.linalg.norm(a + t[..., None] * ab - c, axis=-1)
+        return np.all(gap >= circles[:, 2] - 1e-6, axis=-1)
+
+    @staticmethod
+    def _dijkstra(cost: np.ndarray) -> list[int] | None:
+        """Node indices of the cheapest path from node 0 to node 1 of the dense ``cost``."""
+        n = len(cost)
+        best = np.full(n, np.inf)
+        best[0] = 0.0
+        parent = np.full(n, -1)
+        done = np.zeros(n, dtype=bool)
+        while True:
+            cur = int(np.argmin(np.where(done, np.inf, best)))
+            if not np.isfinite(best[cur]) or done[cur]:
+                return None
+            if cur == 1:
+                break
+            done[cur] = True
+            new = best[cur] + cost[cur]
+            better = (new < best) & ~done
+            best[better], parent[better] = new[better], cur
+        out = [1]
+        while out[-1] != 0:
+            out.append(int(parent[out[-1]]))
+        return out[::-1]
+
+
+class FeedbackPusher:
+    """Pushes box ``index`` to ``goal`` with actions that are a function of the observation.
+
+    Demonstrations are imitated by policies that see the last two observations, so nothing
+    the expert does may depend on what they cannot see (a replan timer, a phase kept with
+    hysteresis, a back-off counter). Every step, from the observation alone:
+
+    1. the box's route to its goal (``TangentPlanner``, ``BOX_CLEARANCES`` from the other
+       boxes, ``BOX_MARGIN`` inside the workspace) gives the push direction d (box -> the
+       point ``BOX_LOOKAHEAD`` along it);
+    2. if the rod is in the push cone behind the box (at most ``CONE_ANGLE`` off -d and
+       ``CONE_RANGE`` from the box centre) it pushes along d at ``FEEDBACK_PUSH_SPEED``, correcting
+       sideways toward the box's centre line plus an offset toward the side the box drifts to
+       (its velocity: the difference of two observations), slower the farther it is off;
+    3. otherwise it travels at ``TRAVEL_SPEED`` along the tangent route around the boxes
+       (``ROD_CLEARANCE``) to the park point ``PARK_BEHIND`` behind the box, leaving a box's
+       clearance circle radially first when it is inside one.
+
+    ``act`` returns None once the box is ``GOAL_TOLERANCE`` from its goal, or ``FINISH_RADIUS``
+    once the rod is out of the cone (or, a safety net, after ``MAX_PUSH_STEPS``)."""
+
+    def __init__(self, planner: TangentPlanner | None = None, speed: float = 1.0) -> None:
+        self.planner = planner or TangentPlanner()
+        x0, x1, y0, y1 = GRID_BOUNDS
+        m = BOX_MARGIN
+        self.box_planner = TangentPlanner((x0 + m, x1 - m, y0 + m, y1 - m))
+        self.speed = speed
+        self.index = -1
+        self.goal = np.zeros(2)
+
+    def start(self, index: int, goal: np.ndarray) -> None:
+        self.index, self.goal = index, np.asarray(goal, dtype=np.float64)
+        self.prev_box: np.ndarray | None = None
+        self.steps = 0
+        #: "push" or "travel": what the last action did (for diagnostics; never read back).
+        self.regime = "travel"
+
+    def _waypoint(self, boxes: np.ndarray) -> np.ndarray:
+        """Where the box heads: the goal, or the point ``BOX_LOOKAHEAD`` along its route."""
+        box = boxes[self.index]
+        others = np.delete(boxes, self.index, axis=0)
+        path = None
+        for clearance in BOX_CLEARANCES:
+            circles = np.column_stack([others, np.full(len(others), clearance)])
+            path = self.box_planner.plan(box, self.goal, circles, fallback=False)
+            if path is not None:
+                break
+        if path is None or len(path) <= 2:
+            return self.goal
+        return _along(path, box, BOX_LOOKAHEAD)
+
+    def act(self, obs: np.ndarray) -> np.ndarray | None:
+        desired = np.asarray(obs[:2], dtype=np.float64)
+        rod = np.asarray(obs[2:4], dtype=np.float64)
+        boxes = BoxPusher.boxes(obs)
+        box = boxes[self.index]
+        velocity = np.zeros(2) if self.prev_box is None else box - self.prev_box
+        self.prev_box = box.copy()
+        self.steps += 1
+        remaining = float(np.linalg.norm(self.goal - box))
+        if remaining < GOAL_TOLERANCE or self.steps > MAX_PUSH_STEPS:
+            return None
+        waypoint = self._waypoint(boxes)
+        d = _unit(waypoint - box)
+        n = np.array([-d[1], d[0]])
+        rel = box - rod
+        along, lateral = float(rel @ d), float(rel @ n)
+        reach = along * math.tan(math.radians(CONE_ANGLE))
+        pushing = 0.0 < along < CONE_RANGE and abs(lateral) < reach
+        if not pushing and remaining < FINISH_RADIUS:
+            return None  # near enough; going round again for the last centimetre is not worth it
+        if pushing:
+            drift = float(np.clip(FEEDBACK_DRIFT_LEAD * (velocity @ n), -DRIFT_CAP, DRIFT_CAP))
+            speed = min(FEEDBACK_PUSH_SPEED * self.speed, remaining * 0.5 + 1e-3)
+            speed *= 1.0 - abs(lateral) / reach  # re-centre before pushing on
+            self.regime = "push"
+            move = speed * d + FEEDBACK_LATERAL_GAIN * (lateral + drift) * n
+            return BoxPusher._toward(desired, rod + LEAD * move, MAX_DELTA)
+        self.regime = "travel"
+        step = TRAVEL_SPEED * self.speed
+        away = rod - boxes
+        gap = np.linalg.norm(away, axis=1)
+        deepest = int(np.argmin(gap - ROD_CLEARANCE))
+        if gap[deepest] < ROD_CLEARANCE - BACK_OFF_SLACK:  # inside a box's circle: leave it
+            return BoxPusher._toward(desired, rod + LEAD * step * _unit(away[deepest]), MAX_DELTA)
+        park = box - PARK_BEHIND * d
+        circles = np.column_stack([boxes, np.full(len(boxes), ROD_CLEARANCE)])
+        route = self.planner.plan(rod, park, circles)
+        carrot = next((p for p in route[1:] if np.linalg.norm(p - rod) > 1e-3), route[-1])
+        step = min(step, float(np.linalg.norm(carrot - rod)))
+        return BoxPusher._toward(desired, rod + LEAD * step * _unit(carrot - rod), MAX_DELTA)
+
+
 class _SequentialPushExpert(ScriptedExpert):
     """Runs a list of (box index, goal) pushes, then re-pushes boxes that drifted."""
 
+    #: Push with ``FeedbackPusher`` (actions a function of the observation) instead of
+    #: ``BoxPusher``.
+    feedback = False
+
     def _start_plan(self, obs: np.ndarray, rng: np.random.Generator, plan) -> None:
-        self.pusher = BoxPusher(GridPlanner(), speed=float(rng.uniform(*SPEED_FACTOR)))
+        speed = float(rng.uniform(*SPEED_FACTOR))
+        if self.feedback:
+            self.pusher = FeedbackPusher(speed=speed)
+        else:
+            self.pusher = BoxPusher(GridPlanner(), speed=speed)
         self.plan = [
             (i, np.asarray(g) + rng.uniform(-GOAL_JITTER, GOAL_JITTER, 2)) for i, g in plan
         ]
@@ -372,6 +589,7 @@ class PushingExpert(_SequentialPushExpert):
 
     env_id = "vfp/Pushing-v0"
     num_modes = PUSHING_MODES
+    feedback = True
 
     @property
     def mode_names(self) -> tuple[str, ...]:
