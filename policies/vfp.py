@@ -144,7 +144,11 @@ class VFPConfig(PolicyConfig):
     some noise draws and another for others: the noise, not the latent, picks the mode)."""
     zero_time_fraction: float = 0.0
     """``assignment="best"``: share of training samples drawn at ``t = 0`` (the one time that
-    one-step inference uses) instead of ``t ~ U(0, 1)``."""
+    one-step inference uses) instead of ``t ~ U(0, 1)``. Measured once (Avoiding, 480 demos,
+    9,000 steps, seed 0, first 100 shared episodes): 0.25 gave success 0.90 / 0.98 / 0.92 at
+    3k / 6k / 9k steps, entropy 0.74 at 9k, against 0.95 / 0.87 / 0.94 and 0.80 with 0; the
+    one-step chunks were closer to the demos (``vfp diagnose``: prior-decode error 0.037 vs
+    0.051, noise spread 0.010 vs 0.014) but success no better, so the default stays 0."""
     wta_epsilon: float = 0.05
     """``assignment="best"``: share of the flow loss spread evenly over the non-winning experts
     (keeps every expert trained, against dead experts)."""
