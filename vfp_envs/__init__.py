@@ -11,13 +11,16 @@ from __future__ import annotations
 import gymnasium as gym
 
 from vfp_envs.avoiding import AvoidingEnv
+from vfp_envs.cups import CupsNestingEnv
 from vfp_envs.kitchen import KitchenEnv
 from vfp_envs.metaworld import TASK_GROUPS, MetaWorldEnv, resolve_env
 from vfp_envs.pushing import PushingEnv
 from vfp_envs.sorting import SortingEnv
+from vfp_envs.tubes import TubesPlacementEnv
 
 __all__ = [
     "AvoidingEnv",
+    "CupsNestingEnv",
     "ENV_IDS",
     "KitchenEnv",
     "METAWORLD_ENV_ID",
@@ -25,6 +28,7 @@ __all__ = [
     "PushingEnv",
     "SortingEnv",
     "TASK_GROUPS",
+    "TubesPlacementEnv",
     "resolve_env",
 ]
 
@@ -35,6 +39,8 @@ _REGISTRY = {
     "vfp/Pushing-v0": ("vfp_envs.pushing:PushingEnv", 420),
     "vfp/Sorting-v0": ("vfp_envs.sorting:SortingEnv", None),
     "vfp/Kitchen-v0": ("vfp_envs.kitchen:KitchenEnv", 650),
+    "vfp/CupsNesting-v0": ("vfp_envs.cups:CupsNestingEnv", 500),
+    "vfp/TubesPlacement-v0": ("vfp_envs.tubes:TubesPlacementEnv", 900),
 }
 #: Meta-World tasks (one id, the task is ``env_name``); not one of the multi-modal ``ENV_IDS``.
 METAWORLD_ENV_ID = "vfp/MetaWorld-v0"

@@ -111,6 +111,18 @@ class MujocoTaskEnv(gym.Env):
     def _simulate(self) -> None:
         mujoco.mj_step(self.model, self.data, nstep=self.frame_skip)
 
+    def _simulate_checked(self) -> None:
+        """:meth:`_simulate`, then ``RuntimeError`` if MuJoCo flagged a bad acceleration
+        (an unstable contact) during it: the state is then meaningless, reset the env."""
+        warning = self.data.warning[mujoco.mjtWarning.mjWARN_BADQACC]
+        before = int(warning.number)
+        self._simulate()
+        if warning.number != before:
+            raise RuntimeError(
+                f"{type(self).__name__}: MuJoCo became unstable (bad qacc) at time "
+                f"{self.data.time:.3f}s; reset the env"
+            )
+
     def _reset_simulation(self) -> None:
         mujoco.mj_resetData(self.model, self.data)
 

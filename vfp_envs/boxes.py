@@ -204,13 +204,7 @@ class BoxTaskEnv(RodTaskEnv):
     def _advance(self, action: Any) -> np.ndarray:
         """Move the desired position, simulate one env step; the box poses after it."""
         self._ctrl[:] = self._move_desired(action)
-        warnings_before = int(self.data.warning[mujoco.mjtWarning.mjWARN_BADQACC].number)
-        self._simulate()
-        if self.data.warning[mujoco.mjtWarning.mjWARN_BADQACC].number != warnings_before:
-            raise RuntimeError(
-                f"{type(self).__name__}: MuJoCo became unstable (bad qacc) at time "
-                f"{self.data.time:.3f}s; reset the env"
-            )
+        self._simulate_checked()
         return self.box_poses()
 
     def _get_obs(self, poses: np.ndarray | None = None) -> np.ndarray:

@@ -6,6 +6,7 @@ import inspect
 
 from demos.experts.avoiding import AvoidingExpert
 from demos.experts.base import ScriptedExpert
+from demos.experts.bimanual import CupsNestingExpert, TubesPlacementExpert
 from demos.experts.kitchen import KitchenExpert
 from demos.experts.metaworld import MetaWorldExpert
 from demos.experts.pushing import PushingExpert, SortingExpert
@@ -13,7 +14,15 @@ from demos.experts.pushing import PushingExpert, SortingExpert
 #: env id -> expert class
 EXPERTS: dict[str, type[ScriptedExpert]] = {
     cls.env_id: cls
-    for cls in (AvoidingExpert, PushingExpert, SortingExpert, KitchenExpert, MetaWorldExpert)
+    for cls in (
+        AvoidingExpert,
+        PushingExpert,
+        SortingExpert,
+        KitchenExpert,
+        MetaWorldExpert,
+        CupsNestingExpert,
+        TubesPlacementExpert,
+    )
 }
 
 
@@ -37,11 +46,13 @@ def make_expert(env_id: str, env_kwargs: dict | None = None) -> ScriptedExpert:
 
 __all__ = [
     "AvoidingExpert",
+    "CupsNestingExpert",
     "EXPERTS",
     "KitchenExpert",
     "MetaWorldExpert",
     "PushingExpert",
     "ScriptedExpert",
     "SortingExpert",
+    "TubesPlacementExpert",
     "make_expert",
 ]

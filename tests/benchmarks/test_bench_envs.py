@@ -57,7 +57,9 @@ def test_raw_mujoco_loop(benchmark, env_id):
     env = gym.make(env_id).unwrapped
     env.reset(seed=0)
     model, data, n = env.model, env.data, env.frame_skip
-    ctrl = _actions(env.action_space)[:, : model.nu] * 0 + data.ctrl
+    # the reset's controls held (an env's action need not be its ctrl vector: the bimanual rig
+    # drives 10 actuators from 8 action entries)
+    ctrl = np.broadcast_to(data.ctrl.copy(), (STEPS, model.nu))
 
     def run():
         for c in ctrl:

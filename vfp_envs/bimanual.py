@@ -1,0 +1,395 @@
+"""Two-gripper rig shared by the bimanual tasks (CupsNesting, TubesPlacement).
+
+Two parallel-jaw grippers without arms hang above a table: each hand body sits on x/y/z slide
+joints with gravity compensation, its position tracks a *desired* position through position
+actuators, and two fingers on slides pinch along the world x axis. Objects are held by contact
+and friction only (no welds). The scene is an MJCF string because the objects depend on the
+task; the task modules add their bodies with :func:`build_scene`.
+
+Physics settings are the measured ones of ``shared/notes/bimanual-facts.md``: ``solref 0.005 1``
+and ``solimp 0.95 0.99 0.001`` everywhere, elliptic cones, ``impratio 10``, ``implicitfast``,
+margin 0; box pads 24 x 8 x 60 mm with friction 1.5 and condim 4; finger actuators kp 500 with
++-6 N force range (the grip force) and a finger target ramped over 0.2 s; hand actuators
+kp 3000, +-60 N, joint damping 90; timestep 2 ms x 10 substeps (a 20 ms control step).
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import mujoco
+import numpy as np
+from gymnasium import spaces
+
+from vfp_envs.base import MujocoTaskEnv
+
+#: Physics timestep (s) and physics steps per env step.
+TIMESTEP, FRAME_SKIP = 0.002, 10
+#: Largest change of a desired hand coordinate per step, metres (0.25 m/s).
+MAX_DELTA = 0.005
+#: Finger half-opening (inner pad face to the pinch centre) when fully open, metres.
+OPEN_WIDTH = 0.07
+#: Largest change of the desired finger half-opening per step (open <-> closed in 0.2 s).
+FINGER_STEP = OPEN_WIDTH / 10
+#: Desired hand positions are kept inside this box (x, y, z ranges), metres. The lower z
+#: bound keeps the pad tips (0.03 m below the pinch centre) 3 mm above the table.
+WORKSPACE = ((0.25, 0.75), (-0.35, 0.35), (0.033, 0.35))
+#: Names of the two grippers, in observation and action order.
+GRIPPER_NAMES = ("left", "right")
+#: Start of each gripper's pinch centre (x, y, z), metres.
+GRIPPER_HOMES = ((0.5, -0.25, 0.2), (0.5, 0.25, 0.2))
+#: Observation entries per gripper: desired xyz, hand xyz, desired and actual half-opening.
+GRIPPER_OBS = 8
+#: Observation entries per free object: position xyz and quaternion (w, x, y, z).
+OBJECT_OBS = 7
+
+_SCENE = """<mujoco model="{model}">
+  <compiler angle="radian" autolimits="true"/>
+  <option timestep="{timestep}" integrator="implicitfast" cone="elliptic" impratio="10"/>
+  <visual>
+    <global offwidth="640" offheight="640"/>
+    <quality shadowsize="0"/>
+  </visual>
+  <default>
+    <geom solref="0.005 1" solimp="0.95 0.99 0.001" margin="0" friction="0.3 0.005 0.0001"/>
+    <default class="pad">
+      <geom type="box" size="0.004 0.012 0.03" friction="1.5 0.02 0.001" condim="4"
+            mass="0.02" rgba="0.2 0.2 0.2 1"/>
+    </default>
+  </default>
+  <asset>
+    <texture name="grid" type="2d" builtin="checker" rgb1="0.93 0.93 0.93" rgb2="0.86 0.86 0.86"
+             width="256" height="256"/>
+    <material name="table" texture="grid" texrepeat="8 8"/>
+  </asset>
+  <worldbody>
+    <light pos="0.5 0.0 2.0" dir="0 0 -1" directional="true" castshadow="false"/>
+    <camera name="top" pos="0.5 0 2.2" xyaxes="1 0 0 0 1 0" fovy="22"/>
+    <camera name="side" pos="1.25 0 0.45" xyaxes="0 1 0 -0.4 0 1" fovy="45"/>
+    <geom name="table" type="plane" pos="0.5 0 0" size="0.5 0.5 0.01" material="table"
+          friction="1 0.005 0.0001"/>
+{grippers}
+{objects}
+  </worldbody>
+  <contact>
+{excludes}
+  </contact>
+  <actuator>
+{actuators}
+  </actuator>
+</mujoco>
+"""
+_GRIPPER = """    <body name="{g}_hand" gravcomp="1">
+      <joint name="{g}_x" type="slide" axis="1 0 0" damping="90"/>
+      <joint name="{g}_y" type="slide" axis="0 1 0" damping="90"/>
+      <joint name="{g}_z" type="slide" axis="0 0 1" damping="90"/>
+      <geom name="{g}_palm" type="box" pos="0 0 0.04" size="0.09 0.015 0.01" mass="0.56"
+            rgba="{rgba}"/>
+      <body name="{g}_finger_a" gravcomp="1">
+        <joint name="{g}_finger_a" type="slide" axis="-1 0 0" range="0 {open}" damping="4"/>
+        <geom name="{g}_pad_a" class="pad" pos="-0.004 0 0"/>
+      </body>
+      <body name="{g}_finger_b" gravcomp="1">
+        <joint name="{g}_finger_b" type="slide" axis="1 0 0" range="0 {open}" damping="4"/>
+        <geom name="{g}_pad_b" class="pad" pos="0.004 0 0"/>
+      </body>
+    </body>"""
+_GRIPPER_ACTUATORS = """    <position name="{g}_x" joint="{g}_x" kp="3000" forcerange="-60 60"/>
+    <position name="{g}_y" joint="{g}_y" kp="3000" forcerange="-60 60"/>
+    <position name="{g}_z" joint="{g}_z" kp="3000" forcerange="-60 60"/>
+    <position name="{g}_finger_a" joint="{g}_finger_a" kp="500" forcerange="-6 6"/>
+    <position name="{g}_finger_b" joint="{g}_finger_b" kp="500" forcerange="-6 6"/>"""
+_GRIPPER_COLOURS = ("0.3 0.45 0.8 1", "0.85 0.55 0.2 1")
+
+
+def quat_mul(a: tuple[float, ...], b: tuple[float, ...]) -> tuple[float, float, float, float]:
+    """Hamilton product of two quaternions (w, x, y, z)."""
+    aw, ax, ay, az = a
+    bw, bx, by, bz = b
+    return (
+        aw * bw - ax * bx - ay * by - az * bz,
+        aw * bx + ax * bw + ay * bz - az * by,
+        aw * by - ax * bz + ay * bw + az * bx,
+        aw * bz + ax * by - ay * bx + az * bw,
+    )
+
+
+def tapered_wall_xml(
+    name: str,
+    r_bottom: float,
+    r_top: float,
+    height: float,
+    thickness: float,
+    segments: int,
+    mass: float,
+    rgba: str,
+) -> str:
+    """MJCF geoms of a hollow, tapered ring wall (cups, buckets) standing on z = 0.
+
+    ``segments`` boxes whose centre line runs from radius ``r_bottom`` at z = 0 to ``r_top``
+    at the top, tilted outward; each is ~3 mm wider than its share of the top circumference so the
+    wall has no gaps. ``mass`` is the whole wall's."""
+    taper = math.atan2(r_top - r_bottom, height)
+    slant = math.hypot(r_top - r_bottom, height)
+    r_mid = (r_bottom + r_top) / 2
+    half_width = math.pi * r_top / segments + 0.0016
+    tilt = (math.cos(taper / 2), 0.0, math.sin(taper / 2), 0.0)  # about the local y axis
+    lines = []
+    for k in range(segments):
+        phi = 2 * math.pi * k / segments
+        quat = quat_mul((math.cos(phi / 2), 0.0, 0.0, math.sin(phi / 2)), tilt)
+        lines.append(
+            f'      <geom name="{name}_wall{k}" type="box" '
+            f'pos="{r_mid * math.cos(phi):.6f} {r_mid * math.sin(phi):.6f} {height / 2:.6f}" '
+            f'quat="{" ".join(f"{q:.6f}" for q in quat)}" '
+            f'size="{thickness / 2} {half_width:.6f} {slant / 2:.6f}" '
+            f'mass="{mass / segments:.6f}" rgba="{rgba}"/>'
+        )
+    return "\n".join(lines)
+
+
+def build_scene(model: str, objects: str) -> mujoco.MjModel:
+    """Compile the rig with the task's ``objects`` (MJCF bodies inside ``<worldbody>``)."""
+    grippers = "\n".join(
+        _GRIPPER.format(g=g, rgba=rgba, open=OPEN_WIDTH)
+        for g, rgba in zip(GRIPPER_NAMES, _GRIPPER_COLOURS, strict=True)
+    )
+    excludes = "\n".join(
+        f'    <exclude body1="{g}_finger_a" body2="{g}_finger_b"/>' for g in GRIPPER_NAMES
+    )
+    actuators = "\n".join(_GRIPPER_ACTUATORS.format(g=g) for g in GRIPPER_NAMES)
+    xml = _SCENE.format(
+        model=model,
+        timestep=TIMESTEP,
+        grippers=grippers,
+        objects=objects,
+        excludes=excludes,
+        actuators=actuators,
+    )
+    return mujoco.MjModel.from_xml_string(xml)
+
+
+class BimanualEnv(MujocoTaskEnv):
+    """Base of the bimanual tasks: two grippers, free objects, action and observation layout.
+
+    Action (8, float32), per gripper in the order ``left``, ``right``:
+    ``[dx, dy, dz, grip]`` - change of the desired pinch-centre position (metres, clipped to
+    +-``MAX_DELTA``; the desired position is kept inside ``WORKSPACE``) and a finger command in
+    [-1, 1]: the desired finger half-opening moves by ``-grip * FINGER_STEP`` per step inside
+    [0, ``OPEN_WIDTH``] (+1 closes, -1 opens, fully in 10 steps). A closed finger target lies
+    inside the grasped object, so the grip force sits at the actuator's 6 N limit.
+
+    Observation: per gripper ``[desired x, y, z, hand x, y, z, desired half-opening, actual
+    half-opening]`` (``GRIPPER_OBS`` = 8), then per object in ``object_names`` order
+    ``[x, y, z, qw, qx, qy, qz]`` (``OBJECT_OBS`` = 7; the body frame's world pose).
+    Subclasses give the objects (:meth:`objects_xml`), the start distribution, success and
+    modes.
+
+    Args:
+        render_mode: ``None`` or ``"rgb_array"`` (renderer created lazily).
+        width, height: frame size in pixels.
+        camera: ``"side"`` or ``"top"``.
+    """
+
+    #: Free bodies whose poses are observed, in observation order; set by subclasses.
+    object_names: tuple[str, ...] = ()
+    #: Name of the reset option that places the objects (``[n, 7]`` xyz + quaternion).
+    poses_option: str = "object_poses"
+    #: An object whose origin rises above this height is lifted; the first one lifted decides
+    #: the mode (see :meth:`_update_mode`). Metres; set by subclasses.
+    lift_height: float = 0.05
+
+    #: Model name of the compiled scene; set by subclasses.
+    scene_name: str = "vfp_bimanual"
+
+    def __init__(
+        self,
+        render_mode: str | None = None,
+        width: int = 480,
+        height: int = 480,
+        camera: str = "side",
+    ) -> None:
+        model = build_scene(self.scene_name, self.objects_xml())
+        super().__init__(model, FRAME_SKIP, render_mode, width, height, camera)
+        m = self.model
+
+        def joint_adr(name: str, table: np.ndarray) -> int:
+            return int(table[mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_JOINT, name)])
+
+        # qpos addresses of each gripper's x, y, z, finger a, finger b joints
+        self._grip_qadr = np.array(
+            [
+                [joint_adr(f"{g}_{j}", m.jnt_qposadr) for j in ("x", "y", "z")]
+                + [joint_adr(f"{g}_finger_{f}", m.jnt_qposadr) for f in "ab"]
+                for g in GRIPPER_NAMES
+            ]
+        )
+        self._grip_vadr = np.array(
+            [[joint_adr(f"{g}_{j}", m.jnt_dofadr) for j in ("x", "y", "z")] for g in GRIPPER_NAMES]
+        )
+        self._obj_qadr = [joint_adr(name, m.jnt_qposadr) for name in self.object_names]
+        self._obj_vadr = [joint_adr(name, m.jnt_dofadr) for name in self.object_names]
+        n_obs = GRIPPER_OBS * len(GRIPPER_NAMES) + OBJECT_OBS * len(self.object_names)
+        one = [MAX_DELTA] * 3 + [1.0]
+        self.action_space = spaces.Box(
+            -np.array(one * 2, np.float32), np.array(one * 2, np.float32), dtype=np.float32
+        )
+        (x0, x1), (y0, y1), (z0, z1) = WORKSPACE
+        margin = 0.1
+        g_low = [x0, y0, z0, x0 - margin, y0 - margin, z0 - margin, 0.0, 0.0]
+        g_high = [x1, y1, z1, x1 + margin, y1 + margin, z1 + margin, OPEN_WIDTH, OPEN_WIDTH]
+        # Objects may be carried anywhere the hands reach, or dropped off the table.
+        o_low = [x0 - 0.5, y0 - 0.5, -1.0, -1.0, -1.0, -1.0, -1.0]
+        o_high = [x1 + 0.5, y1 + 0.5, 1.0, 1.0, 1.0, 1.0, 1.0]
+        n_obj = len(self.object_names)
+        self.observation_space = spaces.Box(
+            np.array(g_low * 2 + o_low * n_obj, np.float32),
+            np.array(g_high * 2 + o_high * n_obj, np.float32),
+            dtype=np.float32,
+        )
+        self._desired = np.zeros((2, 4))  # per gripper: desired x, y, z, half-opening
+        self._ws_low = np.array([WORKSPACE[0][0], WORKSPACE[1][0], WORKSPACE[2][0], 0.0])
+        self._ws_high = np.array([WORKSPACE[0][1], WORKSPACE[1][1], WORKSPACE[2][1], OPEN_WIDTH])
+        self._step_limit = np.array([MAX_DELTA] * 3 + [FINGER_STEP])
+        self._obs = np.zeros(n_obs, dtype=np.float32)
+        self._mode = -1
+
+    # -- episode ----------------------------------------------------------------------------
+    def reset(
+        self, *, seed: int | None = None, options: dict[str, Any] | None = None
+    ) -> tuple[np.ndarray, dict[str, Any]]:
+        super().reset(seed=seed)
+        poses = self._random_poses()
+        n = len(self.object_names)
+        given = self._option_array(options, self.poses_option, (n, 7), "xyz + quaternion each")
+        grippers = self._option_array(options, "gripper_positions", (2, 3), "xyz per gripper")
+        widths = self._option_array(options, "finger_openings", (2,), "half-opening, metres")
+        self._reset_rig(grippers, poses if given is None else given, widths)
+        self._mode = -1
+        return self._get_obs(), self._info()
+
+    def step(self, action: Any) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
+        self._advance(action)
+        info = self._info()
+        success = info["is_success"]
+        return self._get_obs(), 1.0 if success else 0.0, success, False, info
+
+    @staticmethod
+    def objects_xml() -> str:
+        """MJCF bodies of the task's objects (free joints named like their bodies)."""
+        raise NotImplementedError
+
+    def _random_poses(self) -> np.ndarray:
+        """Start poses of the objects, ``[n, 7]``, drawn from ``np_random``."""
+        raise NotImplementedError
+
+    def _upright_poses(self, starts: tuple, yaw_range: tuple[float, float], z: float) -> np.ndarray:
+        """One pose per ``((x_min, x_max), (y_min, y_max))`` of ``starts``: x, y and a yaw
+        about the vertical uniform from ``np_random``, at height ``z``."""
+        rng = self.np_random
+        poses = np.zeros((len(starts), 7))
+        for i, ((x0, x1), (y0, y1)) in enumerate(starts):
+            yaw = rng.uniform(*yaw_range)
+            poses[i, :3] = rng.uniform(x0, x1), rng.uniform(y0, y1), z
+            poses[i, 3:] = math.cos(yaw / 2), 0.0, 0.0, math.sin(yaw / 2)
+        return poses
+
+    def _info(self) -> dict[str, Any]:
+        """Step info: at least ``is_success`` (bool) and ``mode`` (int)."""
+        raise NotImplementedError
+
+    def _update_mode(self, poses: np.ndarray) -> None:
+        """Once an object is first lifted, set the mode ``2 * object + gripper``: the highest
+        lifted object and the gripper nearest to it in x-y (the one carrying it)."""
+        if self._mode >= 0:
+            return
+        lifted = np.flatnonzero(poses[:, 2] > self.lift_height)
+        if lifted.size:
+            obj = int(lifted[np.argmax(poses[lifted, 2])])
+            dist = np.linalg.norm(self.hand_positions()[:, :2] - poses[obj, :2], axis=1)
+            self._mode = 2 * obj + int(np.argmin(dist))
+
+    # -- state ------------------------------------------------------------------------------
+    def _reset_rig(
+        self, grippers: np.ndarray | None, object_poses: np.ndarray, widths: np.ndarray | None
+    ) -> None:
+        """Reset the simulator: grippers at ``grippers`` ([2, xyz], home when None) with
+        half-openings ``widths`` ([2], open when None), objects at ``object_poses``
+        ([n, 7] xyz + quaternion)."""
+        self._reset_simulation()
+        qpos = self.data.qpos
+        grippers = np.asarray(GRIPPER_HOMES) if grippers is None else grippers
+        widths = np.full(2, OPEN_WIDTH) if widths is None else widths
+        for g in range(2):
+            qpos[self._grip_qadr[g, :3]] = grippers[g]
+            qpos[self._grip_qadr[g, 3:]] = widths[g]
+            self._desired[g] = (*grippers[g], widths[g])
+        for adr, pose in zip(self._obj_qadr, object_poses, strict=True):
+            quat = np.asarray(pose[3:], dtype=np.float64)
+            qpos[adr : adr + 3] = pose[:3]
+            qpos[adr + 3 : adr + 7] = quat / np.linalg.norm(quat)
+        self._write_ctrl()
+        mujoco.mj_forward(self.model, self.data)
+
+    def _write_ctrl(self) -> None:
+        ctrl = self._ctrl
+        for g in range(2):
+            x, y, z, w = self._desired[g]
+            ctrl[5 * g : 5 * g + 5] = (x, y, z, w, w)
+
+    @staticmethod
+    def _option_array(
+        options: dict[str, Any] | None, key: str, shape: tuple[int, ...], meaning: str
+    ) -> np.ndarray | None:
+        """``options[key]`` as a finite float array of ``shape``, None if absent, else
+        ``ValueError`` naming the expected layout."""
+        if not options or options.get(key) is None:
+            return None
+        value = np.asarray(options[key], dtype=np.float64)
+        if value.shape != shape or not np.all(np.isfinite(value)):
+            raise ValueError(
+                f"options[{key!r}] must be a finite array of shape {shape} ({meaning}); "
+                f"got shape {value.shape}"
+            )
+        return value
+
+    def _advance(self, action: Any) -> None:
+        """Validate ``action`` (``ValueError``, state untouched), move the desired positions
+        and finger openings, simulate one env step."""
+        values = np.asarray(self._validate_action(action)).reshape(2, 4)
+        values[:, 3] = -values[:, 3] * FINGER_STEP  # +1 closes: the opening shrinks
+        step = np.clip(values, -self._step_limit, self._step_limit)
+        self._desired = np.clip(self._desired + step, self._ws_low, self._ws_high)
+        self._write_ctrl()
+        self._simulate_checked()
+
+    def object_poses(self) -> np.ndarray:
+        """World pose of every object, ``[n, (x, y, z, qw, qx, qy, qz)]`` (a copy)."""
+        qpos = self._qpos
+        return np.array([qpos[adr : adr + 7] for adr in self._obj_qadr])
+
+    def object_speeds(self) -> np.ndarray:
+        """Linear speed of every object, m/s."""
+        qvel = self.data.qvel
+        return np.array([math.hypot(*qvel[adr : adr + 3]) for adr in self._obj_vadr])
+
+    def hand_positions(self) -> np.ndarray:
+        """Actual pinch-centre position of each gripper, ``[2, xyz]`` (a copy)."""
+        return self._qpos[self._grip_qadr[:, :3]]
+
+    def finger_openings(self) -> np.ndarray:
+        """Actual finger half-opening of each gripper (mean of its two fingers), metres."""
+        return self._qpos[self._grip_qadr[:, 3:]].mean(axis=1)
+
+    def _get_obs(self) -> np.ndarray:
+        obs = self._obs
+        hands, openings = self.hand_positions(), self.finger_openings()
+        for g in range(2):
+            base = GRIPPER_OBS * g
+            obs[base : base + 3] = self._desired[g, :3]
+            obs[base + 3 : base + 6] = hands[g]
+            obs[base + 6] = self._desired[g, 3]
+            obs[base + 7] = openings[g]
+        obs[GRIPPER_OBS * 2 :] = self.object_poses().ravel()
+        return obs.copy()
