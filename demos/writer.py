@@ -5,6 +5,7 @@ from __future__ import annotations
 import contextlib
 import json
 import os
+import re
 import shutil
 import uuid
 import warnings
@@ -30,13 +31,15 @@ def default_dataset_id(env_id: str, env_kwargs: dict | None = None) -> str:
     """``vfp/Avoiding-v0`` -> ``vfp/avoiding/scripted-v0``; Sorting carries its number of
     boxes: ``vfp/Sorting-v0`` (``num_boxes=6``) -> ``vfp/sorting-6/scripted-v0`` (default 4),
     Meta-World its task: ``Meta-World/MT1`` or ``vfp/MetaWorld-v0`` (``env_name=hammer``) ->
-    ``vfp/metaworld-hammer/scripted-v0``."""
+    ``vfp/metaworld-hammer/scripted-v0``; CamelCase names are hyphenated:
+    ``vfp/CupsNesting-v0`` -> ``vfp/cups-nesting/scripted-v0``."""
     env_id, env_kwargs = vfp_envs.resolve_env(env_id, env_kwargs)
-    name = env_id.split("/")[-1].rsplit("-v", 1)[0].lower()
+    base = env_id.split("/")[-1].rsplit("-v", 1)[0]
+    name = re.sub(r"(?<=[a-z])(?=[A-Z])", "-", base).lower()
     if name == "sorting":
         name += f"-{int(env_kwargs.get('num_boxes', 4))}"
     if env_id == vfp_envs.METAWORLD_ENV_ID:
-        name += f"-{env_kwargs['env_name']}"
+        name = f"metaworld-{env_kwargs['env_name']}"
     return f"vfp/{name}/scripted-v0"
 
 
