@@ -25,6 +25,19 @@ def load_model(asset_name: str) -> mujoco.MjModel:
         return mujoco.MjModel.from_xml_path(str(file))
 
 
+#: MJCF pieces shared by the scenes built in code (boxes, bimanual): offscreen render buffer
+#: size and the checker-textured table material.
+SCENE_VISUAL_XML = """  <visual>
+    <global offwidth="640" offheight="640"/>
+    <quality shadowsize="0"/>
+  </visual>"""
+TABLE_ASSET_XML = """  <asset>
+    <texture name="grid" type="2d" builtin="checker" rgb1="0.93 0.93 0.93" rgb2="0.86 0.86 0.86"
+             width="256" height="256"/>
+    <material name="table" texture="grid" texrepeat="8 8"/>
+  </asset>"""
+
+
 def check_render_mode(render_mode: str | None, supported: list[str]) -> None:
     """``ValueError`` unless ``render_mode`` is ``None`` or one of ``supported``."""
     if render_mode is not None and render_mode not in supported:

@@ -22,7 +22,7 @@ import mujoco
 import numpy as np
 from gymnasium import spaces
 
-from vfp_envs.base import MujocoTaskEnv
+from vfp_envs.base import SCENE_VISUAL_XML, TABLE_ASSET_XML, MujocoTaskEnv
 
 #: Physics timestep (s) and physics steps per env step.
 TIMESTEP, FRAME_SKIP = 0.002, 10
@@ -47,10 +47,7 @@ OBJECT_OBS = 7
 _SCENE = """<mujoco model="{model}">
   <compiler angle="radian" autolimits="true"/>
   <option timestep="{timestep}" integrator="implicitfast" cone="elliptic" impratio="10"/>
-  <visual>
-    <global offwidth="640" offheight="640"/>
-    <quality shadowsize="0"/>
-  </visual>
+{visual}
   <default>
     <geom solref="0.005 1" solimp="0.95 0.99 0.001" margin="0" friction="0.3 0.005 0.0001"/>
     <default class="pad">
@@ -58,11 +55,7 @@ _SCENE = """<mujoco model="{model}">
             mass="0.02" rgba="0.2 0.2 0.2 1"/>
     </default>
   </default>
-  <asset>
-    <texture name="grid" type="2d" builtin="checker" rgb1="0.93 0.93 0.93" rgb2="0.86 0.86 0.86"
-             width="256" height="256"/>
-    <material name="table" texture="grid" texrepeat="8 8"/>
-  </asset>
+{table_asset}
   <worldbody>
     <light pos="0.5 0.0 2.0" dir="0 0 -1" directional="true" castshadow="false"/>
     <camera name="top" pos="0.5 0 2.2" xyaxes="1 0 0 0 1 0" fovy="22"/>
@@ -160,6 +153,8 @@ def build_scene(model: str, objects: str) -> mujoco.MjModel:
     )
     actuators = "\n".join(_GRIPPER_ACTUATORS.format(g=g) for g in GRIPPER_NAMES)
     xml = _SCENE.format(
+        visual=SCENE_VISUAL_XML,
+        table_asset=TABLE_ASSET_XML,
         model=model,
         timestep=TIMESTEP,
         grippers=grippers,

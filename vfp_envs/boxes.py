@@ -18,6 +18,7 @@ import mujoco
 import numpy as np
 from gymnasium import spaces
 
+from vfp_envs.base import SCENE_VISUAL_XML, TABLE_ASSET_XML
 from vfp_envs.rod import ROD_RADIUS, START_XY, RodTaskEnv
 
 #: Half the edge length of every box, metres.
@@ -39,18 +40,11 @@ COLOURS = {
 _SCENE = """<mujoco model="{model}">
   <compiler angle="radian" autolimits="true"/>
   <option timestep="{timestep}" integrator="implicitfast"/>
-  <visual>
-    <global offwidth="640" offheight="640"/>
-    <quality shadowsize="0"/>
-  </visual>
+{visual}
   <default>
     <geom friction="0.4 0.005 0.0001"/>
   </default>
-  <asset>
-    <texture name="grid" type="2d" builtin="checker" rgb1="0.93 0.93 0.93" rgb2="0.86 0.86 0.86"
-             width="256" height="256"/>
-    <material name="table" texture="grid" texrepeat="8 8"/>
-  </asset>
+{table_asset}
   <worldbody>
     <light pos="0.5 0.0 3.0" dir="0 0 -1" directional="true" castshadow="false"/>
     <camera name="top" pos="0.525 0.05 4.0" xyaxes="1 0 0 0 1 0" fovy="11"/>
@@ -105,6 +99,8 @@ def build_scene(model: str, box_colours: list[tuple[str, str]], markers: list[st
         for name, colour in box_colours
     )
     xml = _SCENE.format(
+        visual=SCENE_VISUAL_XML,
+        table_asset=TABLE_ASSET_XML,
         model=model,
         timestep=TIMESTEP,
         markers="\n".join(markers),

@@ -236,17 +236,29 @@ def _along(path: np.ndarray, start: np.ndarray, distance: float) -> np.ndarray:
     return pts[-1]
 
 
-class BoxPusher:
+#: Where box paths are planned: the workspace shrunk by ``BOX_MARGIN`` on every side.
+BOX_BOUNDS = (
+    GRID_BOUNDS[0] + BOX_MARGIN,
+    GRID_BOUNDS[1] - BOX_MARGIN,
+    GRID_BOUNDS[2] + BOX_MARGIN,
+    GRID_BOUNDS[3] - BOX_MARGIN,
+)
+
+
+class _Pusher:
+    """State both pushers share: the rod's planner, the box-path planner, speed, box and goal."""
+
+    def __init__(self, planner, box_planner, speed: float) -> None:
+        self.planner, self.box_planner, self.speed = planner, box_planner, speed
+        self.index = -1
+        self.goal = np.zeros(2)
+
+
+class BoxPusher(_Pusher):
     """Pushes box ``index`` of a box task to ``goal``; ``act`` returns None once it is there."""
 
     def __init__(self, planner: GridPlanner, speed: float = 1.0) -> None:
-        self.planner = planner
-        x0, x1, y0, y1 = GRID_BOUNDS
-        m = BOX_MARGIN
-        self.box_planner = GridPlanner((x0 + m, x1 - m, y0 + m, y1 - m))
-        self.speed = speed
-        self.index = -1
-        self.goal = np.zeros(2)
+        super().__init__(planner, GridPlanner(BOX_BOUNDS), speed)
 
     def start(self, index: int, goal: np.ndarray) -> None:
         self.index, self.goal = index, np.asarray(goal, dtype=np.float64)
@@ -446,7 +458,7 @@ class TangentPlanner:
         return out[::-1]
 
 
-class FeedbackPusher:
+class FeedbackPusher(_Pusher):
     """Pushes box ``index`` to ``goal`` with actions that are a function of the observation.
 
     Demonstrations are imitated by policies that see the last two observations, so nothing
@@ -468,13 +480,7 @@ class FeedbackPusher:
     once the rod is out of the cone (or, a safety net, after ``MAX_PUSH_STEPS``)."""
 
     def __init__(self, planner: TangentPlanner | None = None, speed: float = 1.0) -> None:
-        self.planner = planner or TangentPlanner()
-        x0, x1, y0, y1 = GRID_BOUNDS
-        m = BOX_MARGIN
-        self.box_planner = TangentPlanner((x0 + m, x1 - m, y0 + m, y1 - m))
-        self.speed = speed
-        self.index = -1
-        self.goal = np.zeros(2)
+        super().__init__(planner or TangentPlanner(), TangentPlanner(BOX_BOUNDS), speed)
 
     def start(self, index: int, goal: np.ndarray) -> None:
         self.index, self.goal = index, np.asarray(goal, dtype=np.float64)
