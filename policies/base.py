@@ -57,6 +57,10 @@ class PolicyConfig:
     through ``config.json`` exactly.
     """
 
+    #: Values for fields that a checkpoint written before the field existed lacks: the
+    #: behaviour of that time, where the field's default has since changed it (loading only).
+    LEGACY_DEFAULTS: ClassVar[dict[str, Any]] = {}
+
     obs_dim: int
     """Size of one flat observation vector."""
     action_dim: int
@@ -402,7 +406,8 @@ class Policy(nn.Module, abc.ABC):
                 "use policies.load_policy(path) to load any kind"
             )
         try:
-            config = policy_cls.config_class.from_dict(fields)
+            config_class = policy_cls.config_class
+            config = config_class.from_dict({**config_class.LEGACY_DEFAULTS, **fields})
         except ConfigError as exc:
             raise ConfigError(f"{path / CONFIG_NAME}: {exc}") from exc
         policy = policy_cls(config)

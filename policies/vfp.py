@@ -53,7 +53,7 @@ from __future__ import annotations
 import dataclasses
 import math
 from collections.abc import Mapping
-from typing import Any
+from typing import Any, ClassVar
 
 import numpy as np
 import ot
@@ -75,6 +75,12 @@ class VFPConfig(PolicyConfig):
     """VFP settings. The backbone size fields (``mlp_width``, ``mlp_depth``, ``unet_down_dims``)
     size ONE expert; presets make an expert shallower and narrower than FP's network so that the
     K experts together cost about one FP network and one expert less than FP at inference."""
+
+    LEGACY_DEFAULTS: ClassVar[dict[str, Any]] = {
+        "assign_at_zero": False,
+        "prediction": "velocity",
+        "assign_from_mean": False,
+    }
 
     num_experts: int = 4
     """K flow experts in the MoE decoder."""
@@ -142,6 +148,10 @@ class VFPConfig(PolicyConfig):
     instead of the sample's own ``a_0``, so the responsible expert depends on the chunk and the
     state, not on the noise draw (with the sample's ``a_0`` an expert can take one mode for
     some noise draws and another for others: the noise, not the latent, picks the mode)."""
+    assign_draws: int = 1
+    """``assign_from_mean=False``: noise draws per chunk in the E step; the responsible expert is
+    the one with the lowest one-step error averaged over them (the sample's own ``a_0`` first,
+    then fresh draws) - the expected error of the chunk inference would produce."""
     zero_time_fraction: float = 0.0
     """``assignment="best"``: share of training samples drawn at ``t = 0`` (the one time that
     one-step inference uses) instead of ``t ~ U(0, 1)``. Measured once (Avoiding, 480 demos,
@@ -149,6 +159,14 @@ class VFPConfig(PolicyConfig):
     3k / 6k / 9k steps, entropy 0.74 at 9k, against 0.95 / 0.87 / 0.94 and 0.80 with 0; the
     one-step chunks were closer to the demos (``vfp diagnose``: prior-decode error 0.037 vs
     0.051, noise spread 0.010 vs 0.014) but success no better, so the default stays 0."""
+    noise_scale: float = 1.0
+    """Inference only: the one-step start noise is ``a_0 ~ N(0, noise_scale^2 I)`` - a sampling
+    temperature, as in Glow (training draws ``a_0 ~ N(0, I)`` and is unaffected). Measured, not
+    adopted: on the three paper-protocol checkpoints (Avoiding, 480 held-out episodes from seed
+    50000) 0.5 / 0.7 / 0.85 / 1.0 gave success 0.901 / 0.915 / 0.904 / 0.892 - all of the gain
+    from seed 1 (0.835 -> 0.908 at 0.7; seeds 0 and 2 moved by -0.010 / +0.004) - but on the
+    quickstart-budget checkpoint 0.865 / 0.883 / 0.902 at 0.7 / 0.85 / 1.0: no value helps
+    both, so the default stays the standard normal. 0 (no noise) was worse: 0.836 vs 0.891."""
     wta_epsilon: float = 0.05
     """``assignment="best"``: share of the flow loss spread evenly over the non-winning experts
     (keeps every expert trained, against dead experts)."""
@@ -186,11 +204,13 @@ class VFPConfig(PolicyConfig):
         for name in ("num_experts", "num_codes", "latent_dim", "prior_steps", "ot_subsample"):
             if getattr(self, name) < 1:
                 raise ConfigError(f"{name} must be >= 1, got {getattr(self, name)}")
-        for name in ("ot_iters", "encoder_width", "prior_width"):
+        for name in ("ot_iters", "encoder_width", "prior_width", "assign_draws"):
             if getattr(self, name) < 1:
                 raise ConfigError(f"{name} must be >= 1, got {getattr(self, name)}")
         if self.posterior_std is not None and self.posterior_std <= 0:
             raise ConfigError(f"posterior_std must be > 0 or None, got {self.posterior_std}")
+        if self.noise_scale < 0:
+            raise ConfigError(f"noise_scale must be >= 0, got {self.noise_scale}")
         for name in ("gate_temperature", "code_temperature", "ot_reg", "prior_temperature"):
             if getattr(self, name) <= 0:
                 raise ConfigError(f"{name} must be > 0, got {getattr(self, name)}")
@@ -448,9 +468,16 @@ class VariationalFlowPolicy(Policy):
         err = self._flow_error(v, a0, a1)  # [K, B]
         if cfg.assign_at_zero:
             with torch.no_grad():  # E step on the inference path: one-step chunks from a0
-                e0 = torch.zeros_like(a0) if cfg.assign_from_mean else a0
-                cost = self._flow_error(self.decoder(e0, torch.zeros_like(t), s), e0, a1)
-                best = cost.argmin(0)
+                if cfg.assign_from_mean:
+                    starts = [torch.zeros_like(a0)]
+                else:  # the sample's own a0, then fresh draws: the expected one-step error
+                    starts = [a0] + [torch.randn_like(a0) for _ in range(cfg.assign_draws - 1)]
+                e0 = torch.cat(starts)
+                cost = self._flow_error(
+                    self.decoder(e0, e0.new_zeros(len(e0)), s.repeat(len(starts), 1)), e0,
+                    a1.repeat(len(starts), 1, 1),
+                )  # fmt: skip
+                best = cost.view(k, len(starts), -1).mean(1).argmin(0)
         else:
             best = err.detach().argmin(0)  # E step: the responsible expert per chunk
         weight = F.one_hot(best, k).to(err.dtype) * (1 - cfg.wta_epsilon) + cfg.wta_epsilon / k
@@ -513,7 +540,7 @@ class VariationalFlowPolicy(Policy):
         self, s: Tensor, generator: torch.Generator | None
     ) -> tuple[Tensor, dict[str, Tensor]]:
         z = self._prior_sample(s, generator)
-        a0 = self.noise(len(s), generator)
+        a0 = self.noise(len(s), generator) * self.config.noise_scale
         v, expert = self._velocity_at_zero(a0, s, z)
         return a0 + v, {"expert": expert, "latent": z}  # one Euler step, dt = 1
 
@@ -558,10 +585,14 @@ class VariationalFlowPolicy(Policy):
         noise: Tensor | None = None,
         generator: torch.Generator | None = None,
     ) -> Tensor:
-        """One-step chunk for a given latent, full ``[B, horizon, action_dim]`` in env units."""
+        """One-step chunk for a given latent, full ``[B, horizon, action_dim]`` in env units;
+        ``noise`` is the start ``a_0`` as given (default: a draw scaled by ``noise_scale``)."""
         s = self.normalized_obs(obs)
         z = torch.as_tensor(z, device=self.device)
-        a0 = self.noise(len(s), generator) if noise is None else noise.to(self.device)
+        if noise is None:
+            a0 = self.noise(len(s), generator) * self.config.noise_scale
+        else:
+            a0 = noise.to(self.device)
         v, _ = self._velocity_at_zero(a0, s, z if self.categorical else z.float())
         return self.normalizer.unnormalize_action(a0 + v)
 

@@ -101,6 +101,20 @@ def test_save_load_round_trip_gives_identical_actions(name, tmp_path):
     assert np.allclose(loaded.normalizer.stats()["action"]["max"], 1.0)
 
 
+def test_checkpoint_from_before_a_field_keeps_its_old_behaviour(tmp_path):
+    """A VFP checkpoint written before ``prediction`` / ``noise_scale`` existed loads as the
+    velocity experts and unit noise it was trained and evaluated with, not as today's defaults."""
+    path = tiny("vfp").save_pretrained(tmp_path / "old")
+    fields = json.loads((path / "config.json").read_text())
+    for name in ("prediction", "noise_scale", "assign_from_mean", "assign_at_zero"):
+        del fields[name]
+    (path / "config.json").write_text(json.dumps(fields))
+    cfg = policies.load_policy(path).config
+    assert (cfg.prediction, cfg.noise_scale, cfg.assign_from_mean) == ("velocity", 1.0, False)
+    assert cfg.assign_at_zero is False
+    assert tiny("vfp").config.prediction == "sample"  # new policies get today's defaults
+
+
 @pytest.mark.parametrize("name", NAMES)
 def test_resume_equals_uninterrupted_run(name, tmp_path):
     full = policies.train(tiny(name), ToyDataset(), quick(6), out=tmp_path / "full")
@@ -139,6 +153,7 @@ def test_same_seed_same_weights_on_cpu(name):
         dict(assign_at_zero=False),
         dict(prediction="velocity"),
         dict(assign_from_mean=False),
+        dict(assign_from_mean=False, assign_draws=3),
         dict(prediction="velocity", assignment="gate"),
     ],
     ids=[
@@ -151,6 +166,7 @@ def test_same_seed_same_weights_on_cpu(name):
         "assign-random-t",
         "velocity",
         "assign-from-noise-draw",
+        "assign-expected-over-draws",
         "velocity-gate",
     ],  # fmt: skip
 )
@@ -162,6 +178,17 @@ def test_vfp_variants_train_and_act(variant):
     assert torch.isfinite(actions).all() and policy.nfe == 1
     assert info["expert"].shape == (4,)
     assert int(info["expert"].max()) < max(1, policy.num_experts)
+
+
+def test_vfp_noise_scale_is_the_start_noise_std():
+    """``noise_scale`` scales a_0 at inference: 0 decodes every expert's chunk from a_0 = 0."""
+    policy = policies.train(tiny("vfp", noise_scale=0.0), ToyDataset(), quick(3))
+    obs, z = torch.zeros(4, 2, 1), torch.tensor([0, 1, 0, 1])
+    zero = policy.decode(obs, z, noise=torch.zeros(4, *policy.noise(1).shape[1:]))
+    drawn = policy.decode(obs, z, generator=torch.Generator().manual_seed(1))
+    torch.testing.assert_close(drawn, zero)
+    policy.config.noise_scale = 1.0
+    assert not torch.allclose(policy.decode(obs, z, generator=torch.Generator()), zero)
 
 
 def test_nfe_per_policy():
@@ -254,6 +281,8 @@ def test_unknown_names_and_fields_are_named():
         policies.make_policy("dp", obs_dim=4, action_dim=2, num_experts=3)
     with pytest.raises(policies.ConfigError, match="prediction='eps'; expected 'velocity'"):
         tiny("vfp", prediction="eps")
+    with pytest.raises(policies.ConfigError, match="noise_scale must be >= 0, got -1"):
+        tiny("vfp", noise_scale=-1)
     with pytest.raises(policies.ConfigError, match="prior='gauss'"):
         policies.make_policy("vfp", obs_dim=4, action_dim=2, prior="gauss")
     with pytest.raises(policies.ConfigError, match="exceeds horizon"):
