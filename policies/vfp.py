@@ -80,6 +80,7 @@ class VFPConfig(PolicyConfig):
         "assign_at_zero": False,
         "prediction": "velocity",
         "assign_from_mean": False,
+        "assign_draws": 1,
     }
 
     num_experts: int = 4
@@ -145,13 +146,19 @@ class VFPConfig(PolicyConfig):
     chunks from the start state went left or right depending on ``a_0``."""
     assign_from_mean: bool = True
     """``assign_at_zero``: the E step's one-step chunks start from ``a_0 = 0`` (the noise mean)
-    instead of the sample's own ``a_0``, so the responsible expert depends on the chunk and the
-    state, not on the noise draw (with the sample's ``a_0`` an expert can take one mode for
+    instead of noise draws (``assign_draws``), so the responsible expert depends on the chunk and
+    the state, not on the noise draw (with the sample's ``a_0`` an expert can take one mode for
     some noise draws and another for others: the noise, not the latent, picks the mode)."""
     assign_draws: int = 1
     """``assign_from_mean=False``: noise draws per chunk in the E step; the responsible expert is
     the one with the lowest one-step error averaged over them (the sample's own ``a_0`` first,
-    then fresh draws) - the expected error of the chunk inference would produce."""
+    then fresh draws) - the expected error of the chunk inference would produce, without the
+    input ``a_0 = 0`` that the experts never see in training. Measured, not adopted (Avoiding,
+    480 demos, 9,000 steps; 480 episodes on held-out seeds from 50000 / the protocol's from
+    10000), 4 draws against the default: training seed 1 0.881 / 0.881 vs 0.835 / 0.850
+    (entropy 0.83 vs 0.72), seed 0 0.904 / 0.879 vs 0.923 / 0.915; quickstart budget (200
+    demos, 7,000 steps) 0.858 / 0.84 (100 episodes; entropy 0.68) vs 0.902 / 0.88 (0.76) - and
+    the extra no-grad pass over 4x the batch made a training step ~1.9x FlowPolicy's (vs ~1.0)."""
     zero_time_fraction: float = 0.0
     """``assignment="best"``: share of training samples drawn at ``t = 0`` (the one time that
     one-step inference uses) instead of ``t ~ U(0, 1)``. Measured once (Avoiding, 480 demos,

@@ -106,12 +106,12 @@ def test_checkpoint_from_before_a_field_keeps_its_old_behaviour(tmp_path):
     velocity experts and unit noise it was trained and evaluated with, not as today's defaults."""
     path = tiny("vfp").save_pretrained(tmp_path / "old")
     fields = json.loads((path / "config.json").read_text())
-    for name in ("prediction", "noise_scale", "assign_from_mean", "assign_at_zero"):
+    for name in ("prediction", "noise_scale", "assign_from_mean", "assign_at_zero", "assign_draws"):
         del fields[name]
     (path / "config.json").write_text(json.dumps(fields))
     cfg = policies.load_policy(path).config
     assert (cfg.prediction, cfg.noise_scale, cfg.assign_from_mean) == ("velocity", 1.0, False)
-    assert cfg.assign_at_zero is False
+    assert cfg.assign_at_zero is False and cfg.assign_draws == 1
     assert tiny("vfp").config.prediction == "sample"  # new policies get today's defaults
 
 
