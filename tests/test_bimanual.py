@@ -58,6 +58,19 @@ def test_reset_randomises_cups_per_seed(env):
         np.testing.assert_allclose([_cup(obs, 0)[2], _cup(obs, 1)[2]], 0.0, atol=1e-9)
 
 
+def test_relative_rows_are_squashed_differences(env):
+    obs, _ = env.reset(seed=5)
+    assert obs.shape == (45,)
+    hands = [obs[GRIPPER_OBS * g + 3 : GRIPPER_OBS * g + 6] for g in range(2)]
+    rel = [_cup(obs, c) - hands[g] for g in range(2) for c in range(2)]
+    rel.append(_cup(obs, 0) - _cup(obs, 1))
+    np.testing.assert_allclose(obs[30:], np.tanh(np.concatenate(rel) / 0.02), atol=1e-5)
+    plain = gym.make(ENV_ID, relative_obs=False)
+    first, _ = plain.reset(seed=5)
+    plain.close()
+    np.testing.assert_array_equal(first, obs[:30])
+
+
 def test_bad_actions_name_the_value(env):
     env.reset(seed=0)
     with pytest.raises(ValueError, match=r"shape \(4,\); expected \(8,\)"):

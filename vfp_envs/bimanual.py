@@ -43,6 +43,13 @@ GRIPPER_HOMES = ((0.5, -0.25, 0.2), (0.5, 0.25, 0.2))
 GRIPPER_OBS = 8
 #: Observation entries per free object: position xyz and quaternion (w, x, y, z).
 OBJECT_OBS = 7
+#: Relative entries appended after the objects (``relative_obs=True``): each object's position
+#: minus each hand's (gripper-major, 3 each), then the first object's minus the second's, each
+#: as ``tanh(difference / RELATIVE_SCALE)``: about linear within +-2 cm, where a grasp or a
+#: release must be placed to a few millimetres, and saturating beyond (far away, only the
+#: direction matters; the absolute positions are in the observation as well).
+RELATIVE_OBS_PER_PAIR = 3
+RELATIVE_SCALE = 0.02
 
 _SCENE = """<mujoco model="{model}">
   <compiler angle="radian" autolimits="true"/>
@@ -177,7 +184,11 @@ class BimanualEnv(MujocoTaskEnv):
 
     Observation: per gripper ``[desired x, y, z, hand x, y, z, desired half-opening, actual
     half-opening]`` (``GRIPPER_OBS`` = 8), then per object in ``object_names`` order
-    ``[x, y, z, qw, qx, qy, qz]`` (``OBJECT_OBS`` = 7; the body frame's world pose).
+    ``[x, y, z, qw, qx, qy, qz]`` (``OBJECT_OBS`` = 7; the body frame's world pose); with
+    ``relative_obs`` (default) then, per gripper and per object, ``tanh((object xyz - hand
+    xyz) / 0.02)``, and ``tanh((first object xyz - second object xyz) / 0.02)`` (the same
+    positions as differences, resolved finely within ~2 cm: a policy need not subtract two
+    absolute coordinates to millimetres to see whether a hand is over its target).
     Subclasses give the objects (:meth:`objects_xml`), the start distribution, success and
     modes.
 
@@ -185,6 +196,8 @@ class BimanualEnv(MujocoTaskEnv):
         render_mode: ``None`` or ``"rgb_array"`` (renderer created lazily).
         width, height: frame size in pixels.
         camera: ``"side"`` or ``"top"``.
+        relative_obs: append the relative positions (see above); ``False`` gives the
+            absolute-only layout of the first release.
     """
 
     #: Free bodies whose poses are observed, in observation order; set by subclasses.
@@ -204,7 +217,9 @@ class BimanualEnv(MujocoTaskEnv):
         width: int = 480,
         height: int = 480,
         camera: str = "side",
+        relative_obs: bool = True,
     ) -> None:
+        self.relative_obs = bool(relative_obs)
         model = build_scene(self.scene_name, self.objects_xml())
         super().__init__(model, FRAME_SKIP, render_mode, width, height, camera)
         m = self.model
@@ -225,7 +240,9 @@ class BimanualEnv(MujocoTaskEnv):
         )
         self._obj_qadr = [joint_adr(name, m.jnt_qposadr) for name in self.object_names]
         self._obj_vadr = [joint_adr(name, m.jnt_dofadr) for name in self.object_names]
-        n_obs = GRIPPER_OBS * len(GRIPPER_NAMES) + OBJECT_OBS * len(self.object_names)
+        n_obj = len(self.object_names)
+        n_rel = (2 * n_obj + (n_obj == 2)) * RELATIVE_OBS_PER_PAIR if self.relative_obs else 0
+        n_obs = GRIPPER_OBS * len(GRIPPER_NAMES) + OBJECT_OBS * n_obj + n_rel
         one = [MAX_DELTA] * 3 + [1.0]
         self.action_space = spaces.Box(
             -np.array(one * 2, np.float32), np.array(one * 2, np.float32), dtype=np.float32
@@ -237,10 +254,9 @@ class BimanualEnv(MujocoTaskEnv):
         # Objects may be carried anywhere the hands reach, or dropped off the table.
         o_low = [x0 - 0.5, y0 - 0.5, -1.0, -1.0, -1.0, -1.0, -1.0]
         o_high = [x1 + 0.5, y1 + 0.5, 1.0, 1.0, 1.0, 1.0, 1.0]
-        n_obj = len(self.object_names)
         self.observation_space = spaces.Box(
-            np.array(g_low * 2 + o_low * n_obj, np.float32),
-            np.array(g_high * 2 + o_high * n_obj, np.float32),
+            np.array(g_low * 2 + o_low * n_obj + [-1.0] * n_rel, np.float32),
+            np.array(g_high * 2 + o_high * n_obj + [1.0] * n_rel, np.float32),
             dtype=np.float32,
         )
         self._desired = np.zeros((2, 4))  # per gripper: desired x, y, z, half-opening
@@ -386,5 +402,12 @@ class BimanualEnv(MujocoTaskEnv):
             obs[base + 3 : base + 6] = hands[g]
             obs[base + 6] = self._desired[g, 3]
             obs[base + 7] = openings[g]
-        obs[GRIPPER_OBS * 2 :] = self.object_poses().ravel()
+        poses = self.object_poses()
+        end = GRIPPER_OBS * 2 + OBJECT_OBS * len(poses)
+        obs[GRIPPER_OBS * 2 : end] = poses.ravel()
+        if self.relative_obs:
+            rel = [poses[o, :3] - hands[g] for g in range(2) for o in range(len(poses))]
+            if len(poses) == 2:
+                rel.append(poses[0, :3] - poses[1, :3])
+            obs[end:] = np.tanh(np.concatenate(rel) / RELATIVE_SCALE)
         return obs.copy()

@@ -104,8 +104,9 @@ class CupsNestingEnv(BimanualEnv):
     a NaN/inf raises ``ValueError`` and leaves the simulator untouched.
 
     ## Observation space
-    `Box((30,), float32)`; a gripper's position is its pinch centre (between the pad centres),
-    a cup's position the centre of its base, its quaternion the body orientation:
+    `Box((45,), float32)` (`Box((30,), float32)`, rows 0-29, with ``relative_obs=False``); a
+    gripper's position is its pinch centre (between the pad centres), a cup's position the
+    centre of its base, its quaternion the body orientation:
 
     | index    | observation                              | unit |
     |----------|------------------------------------------|------|
@@ -117,6 +118,13 @@ class CupsNestingEnv(BimanualEnv):
     | 19-22    | blue cup quaternion w, x, y, z           | -    |
     | 23-25    | red cup x, y, z                          | m    |
     | 26-29    | red cup quaternion w, x, y, z            | -    |
+    | 30-32    | tanh((blue cup - left hand) / 0.02), x, y, z | - |
+    | 33-35    | tanh((red cup - left hand) / 0.02)       | -    |
+    | 36-41    | the same for the right hand              | -    |
+    | 42-44    | tanh((blue cup - red cup) / 0.02)        | -    |
+
+    Rows 30-44 repeat positions as differences squashed by ``tanh(d / 0.02)`` (about linear
+    within +-2 cm): whether a hand is over a cup, or one cup over the other, to millimetres.
 
     ## Rewards and success
     Reward is 1.0 on the step that succeeds, 0 otherwise. The episode terminates with
@@ -143,9 +151,11 @@ class CupsNestingEnv(BimanualEnv):
     - ``render_mode``: ``None`` or ``"rgb_array"`` (renderer created lazily).
     - ``width``, ``height``: frame size in pixels (default 480 x 480).
     - ``camera``: ``"side"`` (default) or ``"top"``.
+    - ``relative_obs``: rows 30-44 (default ``True``).
 
     ## Version history
-    - v0: initial release.
+    - v0: initial release; 2026-12-15: relative rows 30-44 added (``relative_obs=False``
+      gives the first layout).
     """
 
     num_modes = NUM_MODES

@@ -77,7 +77,7 @@ class TubesPlacementEnv(BimanualEnv):
     simulator untouched.
 
     ## Observation space
-    `Box((30,), float32)`:
+    `Box((45,), float32)` (`Box((30,), float32)`, rows 0-29, with ``relative_obs=False``):
 
     | index    | observation                              | unit |
     |----------|------------------------------------------|------|
@@ -87,6 +87,10 @@ class TubesPlacementEnv(BimanualEnv):
     | 19-22    | blue tube quaternion w, x, y, z (axis = body y) | - |
     | 23-25    | red tube centre x, y, z                  | m    |
     | 26-29    | red tube quaternion w, x, y, z           | -    |
+    | 30-32    | tanh((blue tube - left hand) / 0.02), x, y, z | - |
+    | 33-35    | tanh((red tube - left hand) / 0.02)      | -    |
+    | 36-41    | the same for the right hand              | -    |
+    | 42-44    | tanh((blue tube - red tube) / 0.02)      | -    |
 
     ## Rewards and success
     Reward is 1.0 on the step that succeeds, 0 otherwise. The episode terminates with
@@ -107,10 +111,11 @@ class TubesPlacementEnv(BimanualEnv):
 
     ## Arguments
     ``render_mode`` (``None`` / ``"rgb_array"``), ``width``, ``height``, ``camera``
-    (``"side"`` / ``"top"``).
+    (``"side"`` / ``"top"``), ``relative_obs`` (default ``True``: rows 30-44).
 
     ## Version history
-    - v0: initial release (tubes lying; standing tubes were not reliable, see the notes).
+    - v0: initial release (tubes lying; standing tubes were not reliable, see the notes);
+      2026-12-15: relative rows 30-44 added (``relative_obs=False`` gives the first layout).
     """
 
     num_modes = NUM_MODES

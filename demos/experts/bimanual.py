@@ -13,13 +13,21 @@ import numpy as np
 
 from demos.experts.base import ScriptedExpert
 from vfp_envs import cups, tubes
-from vfp_envs.bimanual import GRIPPER_HOMES, GRIPPER_OBS, OBJECT_OBS
+from vfp_envs.bimanual import GRIPPER_HOMES, GRIPPER_OBS, OBJECT_OBS, OPEN_WIDTH
 
 #: A waypoint is reached when the hand is this close to it (per axis), metres.
 TOLERANCE = 0.003
-#: Steps to hold still while the fingers close / open.
-GRIP_STEPS, RELEASE_STEPS = 16, 14
-#: Per-episode speed range, metres per step (the action limit is 0.005 per axis).
+#: Proportional gain of the hand: a step moves the desired position by this fraction of its
+#: distance to the waypoint, capped at the episode's speed (so it slows down over the last
+#: ~2 cm instead of stopping dead, and every step depends on where the waypoint is).
+GAIN = 0.2
+#: Closing ends once the desired half-opening is this small (10 steps from open); opening
+#: ends once the desired half-opening is within this of ``OPEN_WIDTH`` and the fingers are
+#: at least ``OPENED`` apart. Both are in the observation: no hidden step counter.
+CLOSED_EPS = 1e-4
+OPENED = 0.055
+#: Per-episode speed range, metres per step (the norm of the step; the action limit is 0.005
+#: per axis).
 SPEED_RANGE = (0.0035, 0.0048)
 #: Per-episode uniform offset of the grasp point from the object's centre (x, y), metres.
 GRASP_JITTER = 0.002
@@ -33,8 +41,10 @@ class PickAndPlaceExpert(ScriptedExpert):
     the hand, move so that the *object* (not the hand) lies above its place, descend to the
     release height, open, rise. The other gripper waits at its park point (home x-y at
     ``park_z``); a task starts once it is there. Waypoints are recomputed from the current
-    observation, so the expert follows where the objects really are. Noise per episode: the
-    speed and a +-``GRASP_JITTER`` offset of each grasp point.
+    observation, so the expert follows where the objects really are; the hand moves in a
+    straight line at the episode's speed and slows down proportionally over the last ~2 cm of
+    each leg (``GAIN``); closing and opening end on the observed finger opening, not on a step
+    count. Noise per episode: the speed and a +-``GRASP_JITTER`` offset of each grasp point.
     """
 
     #: Pinch-centre height above the object's origin when grasping, metres.
@@ -56,7 +66,7 @@ class PickAndPlaceExpert(ScriptedExpert):
         self.tasks = self._tasks()
         self.speed = float(rng.uniform(*SPEED_RANGE))
         self.grasp_jitter = rng.uniform(-GRASP_JITTER, GRASP_JITTER, size=(len(self.tasks), 2))
-        self.task, self.phase, self.wait = 0, 0, 0
+        self.task, self.phase = 0, 0
         self.offset = np.zeros(3)  # object origin relative to the pinch centre, once grasped
 
     @staticmethod
@@ -87,8 +97,12 @@ class PickAndPlaceExpert(ScriptedExpert):
         return phases[self.phase]
 
     def _gripper_delta(self, obs: np.ndarray, gripper: int, target: np.ndarray) -> np.ndarray:
+        """Step of the desired position towards ``target``: ``GAIN`` times the distance,
+        along the straight line, at most ``self.speed`` long."""
         desired = np.asarray(obs[GRIPPER_OBS * gripper : GRIPPER_OBS * gripper + 3])
-        return np.clip(target - desired, -self.speed, self.speed)
+        step = GAIN * (target - desired)
+        norm = float(np.linalg.norm(step))
+        return step * (self.speed / norm) if norm > self.speed else step
 
     @staticmethod
     def _hand(obs: np.ndarray, gripper: int) -> np.ndarray:
@@ -107,10 +121,15 @@ class PickAndPlaceExpert(ScriptedExpert):
         target, grip = self._waypoint(obs)
         hand = self._hand(obs, worker)
         action[4 * worker + 3] = grip
-        if target is None:
-            self.wait += 1
-            if self.wait >= (GRIP_STEPS if self.phase == 2 else RELEASE_STEPS):
-                self.phase, self.wait = self.phase + 1, 0
+        if target is None:  # fingers closing (phase 2) or opening (phase 6), hand still
+            desired_open = obs[GRIPPER_OBS * worker + 6]
+            actual_open = obs[GRIPPER_OBS * worker + 7]
+            if self.phase == 2:
+                done = desired_open <= CLOSED_EPS
+            else:
+                done = desired_open >= OPEN_WIDTH - CLOSED_EPS and actual_open >= OPENED
+            if done:
+                self.phase += 1
             return action.astype(np.float32)
         if self.phase == 3 and hand[2] > target[2] - 0.05:
             self.offset = self._object(obs, obj) - hand  # measured once lifted
