@@ -14,6 +14,7 @@ from collections.abc import Iterator, Sequence
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 import gymnasium as gym
 import numpy as np
@@ -291,6 +292,13 @@ def _install_namespaces(staging: Path, root: Path, dataset_id: str) -> None:
             shutil.copyfile(staging / rel, root / rel)
 
 
+#: Env arguments demonstrations are recorded with, per env id, unless given otherwise
+#: (``--env-kwargs`` overrides them; evaluation never uses them). Pushing: DART-style 4 mm
+#: perturbations of the executed actions, the expert's clean actions recorded - on noise-free
+#: demonstrations DP learned the path but not the pushing feedback (success 0.00 -> 0.23).
+DEMO_ENV_KWARGS: dict[str, dict[str, Any]] = {"vfp/Pushing-v0": {"action_noise": 0.004}}
+
+
 def generate_dataset(
     env_id: str,
     n_episodes: int,
@@ -306,6 +314,7 @@ def generate_dataset(
     dataset; see the CLI ``vfp demos generate``. Returns a summary (kept/dropped, mode
     histogram, location). ``Meta-World/MT1`` is resolved to ``vfp/MetaWorld-v0``."""
     env_id, env_kwargs = vfp_envs.resolve_env(env_id, env_kwargs)
+    env_kwargs = {**DEMO_ENV_KWARGS.get(env_id, {}), **env_kwargs}
     dataset_id = dataset_id or default_dataset_id(env_id, env_kwargs)
     _check_dataset_id(dataset_id)
     if dataset_path(dataset_id).exists() and not overwrite:

@@ -15,7 +15,7 @@ ZERO = np.zeros(2, np.float32)
 
 
 def _box_xy(obs: np.ndarray) -> np.ndarray:
-    return obs[4:].reshape(-1, 4)[:, :2]
+    return obs[4:12].reshape(-1, 4)[:, :2]  # Pushing: the absolute part, two boxes
 
 
 def test_boxes_move_only_by_contact():
@@ -102,6 +102,39 @@ def test_sorting_modes_and_limits_scale_with_num_boxes():
 def test_sorting_rejects_bad_num_boxes(bad):
     with pytest.raises(ValueError, match="num_boxes=.*expected one of 2, 4, 6"):
         gym.make("vfp/Sorting-v0", num_boxes=bad)
+
+
+def test_pushing_observation_appends_rod_relative_features():
+    env = gym.make("vfp/Pushing-v0")
+    obs, _ = env.reset(seed=0, options={"box_poses": [[0.5, -0.2, 0.0], [0.7, 0.2, 0.3]]})
+    assert obs.shape == env.observation_space.shape == (22,)
+    assert env.observation_space.contains(obs)
+    rod = obs[2:4]
+    np.testing.assert_allclose(obs[12:14], obs[0:2] - rod, atol=1e-6)
+    np.testing.assert_allclose(obs[14:16], np.clip(obs[4:6] - rod, -0.1, 0.1), atol=1e-6)
+    np.testing.assert_allclose(obs[16:18], [0.1, 0.1], atol=1e-6)  # far: clipped
+    np.testing.assert_allclose(obs[18:20], np.tanh((obs[4:6] - rod) / 0.02), atol=1e-6)
+    for _ in range(5):
+        obs, *_ = env.step(np.array([0.01, 0.01], np.float32))
+    np.testing.assert_allclose(obs[12:14], obs[0:2] - obs[2:4], atol=1e-6)
+    env.close()
+
+
+def test_pushing_action_noise_perturbs_only_when_asked():
+    a = np.array([0.004, 0.004], np.float32)
+    finals = []
+    for kwargs in ({}, {"action_noise": 0.004}):
+        env = gym.make("vfp/Pushing-v0", **kwargs)
+        env.reset(seed=3)
+        for _ in range(10):
+            obs, *_ = env.step(a)
+        finals.append(obs[:2])
+        env.close()
+    np.testing.assert_allclose(finals[0], np.array([0.525, -0.28]) + 10 * a, atol=1e-6)
+    assert np.abs(finals[1] - finals[0]).max() > 1e-4
+    for bad in ({"action_noise": -0.001}, {"action_noise": 0.05}, {"noise_hold": 0}):
+        with pytest.raises(ValueError):
+            gym.make("vfp/Pushing-v0", **bad)
 
 
 def test_bad_box_poses_rejected():

@@ -169,3 +169,18 @@ def test_sequence_dataset_rejects_bad_shapes():
         demos.SequenceDataset.from_episodes(
             [{"observations": np.zeros((9, 1)), "actions": np.zeros((4, 1))}], 1, 4, 2
         )
+
+
+def test_pushing_demos_are_recorded_with_dart_noise_by_default(minari_root):
+    """Pushing demos perturb the executed actions (DEMO_ENV_KWARGS) unless told otherwise."""
+    import json
+
+    summary = demos.generate_dataset("vfp/Pushing-v0", 1, seed=0, progress=False, workers=1)
+    record = json.loads((summary.path / "generation_summary.json").read_text())
+    assert record["env_kwargs"] == {"action_noise": 0.004}
+    off = demos.generate_dataset(
+        "vfp/Pushing-v0", 1, seed=0, dataset_id="test/push-clean-v0", progress=False,
+        workers=1, env_kwargs={"action_noise": 0.0},
+    )  # fmt: skip
+    clean = json.loads((off.path / "generation_summary.json").read_text())
+    assert clean["env_kwargs"] == {"action_noise": 0.0}

@@ -5,9 +5,10 @@ from __future__ import annotations
 from typing import Any
 
 import numpy as np
+from gymnasium import spaces
 
 from vfp_envs.boxes import BoxTaskEnv, marker_disc
-from vfp_envs.rod import START_XY
+from vfp_envs.rod import MAX_DELTA, START_XY
 
 #: Target centres (x, y), metres (D3IL).
 TARGETS = ((0.42, 0.30), (0.63, 0.30))
@@ -20,6 +21,16 @@ BOXES = ("red", "green")
 TARGET_NAMES = ("left", "right")
 NUM_MODES = 4
 MODE_NAMES = tuple(f"{b} first->{t}" for b in BOXES for t in TARGET_NAMES)
+#: Size of the absolute part of the observation (desired, rod, two box poses); the
+#: rod-relative features follow it.
+BASE_OBS_DIM = 12
+#: The rod-relative box offsets of the observation are clipped to this, metres (the push
+#: cone reaches 0.09 m from the box centre): their normalised range then spans the contact
+#: scale instead of the whole workspace.
+RELATIVE_CLIP = 0.1
+#: ... and repeated as ``tanh(offset / RELATIVE_FINE)``: about linear within +-1 cm, where the
+#: push steers (the expert's sideways correction is 1.8 mm of action per mm of box offset).
+RELATIVE_FINE = 0.02
 
 
 def pushing_mode(box: int, target: int) -> int:
@@ -50,16 +61,27 @@ class PushingEnv(BoxTaskEnv):
     or a NaN/inf raises ``ValueError`` and leaves the simulator untouched.
 
     ## Observation space
-    `Box((12,), float32)`:
+    `Box((22,), float32)`:
 
-    | index | observation          | unit |
-    |-------|----------------------|------|
-    | 0, 1  | desired x, y         | m    |
-    | 2, 3  | rod x, y             | m    |
-    | 4, 5  | red box x, y         | m    |
-    | 6, 7  | red box sin, cos yaw | -    |
-    | 8, 9  | green box x, y       | m    |
-    | 10, 11| green box sin, cos yaw | -  |
+    | index  | observation                                  | unit |
+    |--------|----------------------------------------------|------|
+    | 0, 1   | desired x, y                                 | m    |
+    | 2, 3   | rod x, y                                     | m    |
+    | 4, 5   | red box x, y                                 | m    |
+    | 6, 7   | red box sin, cos yaw                         | -    |
+    | 8, 9   | green box x, y                               | m    |
+    | 10, 11 | green box sin, cos yaw                       | -    |
+    | 12, 13 | desired - rod, x, y                          | m    |
+    | 14, 15 | red box - rod, x, y, clipped to +-0.1        | m    |
+    | 16, 17 | green box - rod, x, y, clipped to +-0.1      | m    |
+    | 18, 19 | tanh((red box - rod) / 0.02), x, y           | -    |
+    | 20, 21 | tanh((green box - rod) / 0.02), x, y         | -    |
+
+    Indices 0-11 are the layout every box task shares (``BoxTaskEnv``); 12-21 repeat, relative
+    to the rod, what pushing is a feedback on: the desired position's lead over the rod (a few
+    millimetres) and where each box sits against the rod at contact range. A policy with
+    per-dimension min-max normalisation cannot resolve those millimetres from the absolute
+    coordinates, whose range is the whole workspace (``RELATIVE_CLIP``, ``RELATIVE_FINE``).
 
     ## Rewards and success
     Reward is 1.0 on the step that succeeds, 0 otherwise. The episode terminates with
@@ -81,15 +103,42 @@ class PushingEnv(BoxTaskEnv):
     ## Arguments
     - ``render_mode``: ``None`` or ``"rgb_array"`` (top-down camera, created lazily).
     - ``width``, ``height``: frame size in pixels (default 480 x 480).
+    - ``action_noise``: standard deviation (metres, per axis) of a perturbation added to every
+      action before it is applied, redrawn from ``np_random`` every ``noise_hold`` steps
+      (default 0: none). For recording demonstrations only (DART, Laskey et al. 2017): the
+      dataset keeps the expert's clean action while the perturbed states show how the expert
+      corrects the desired position, the rod and the box. On noise-free demonstrations the
+      desired position always sits where the previous action put it, so the action is
+      predicted by the coarse state (the path) and a policy learns none of the correction: DP
+      then pushes open-loop and loses the box. ``vfp demos generate vfp/Pushing-v0`` records
+      with 0.004 unless told otherwise (``demos.writer.DEMO_ENV_KWARGS``); evaluate with the
+      default.
+    - ``noise_hold``: steps each perturbation is held (default 1; held perturbations of 4 mm for
+      6 steps gave demonstrations DP fitted worse).
 
     ## Version history
-    - v0: initial release.
+    - v0: initial release; the rod-relative features (indices 12-21) were added to it on
+      2026-12-15 (a policy with min-max normalised absolute coordinates imitated the approach but
+      not the pushing feedback).
     """
 
     num_modes = NUM_MODES
     mode_names = MODE_NAMES
 
-    def __init__(self, render_mode: str | None = None, width: int = 480, height: int = 480) -> None:
+    def __init__(
+        self,
+        render_mode: str | None = None,
+        width: int = 480,
+        height: int = 480,
+        action_noise: float = 0.0,
+        noise_hold: int = 1,
+    ) -> None:
+        if not (np.isfinite(action_noise) and 0.0 <= action_noise <= MAX_DELTA):
+            raise ValueError(f"action_noise={action_noise!r} must be in [0, {MAX_DELTA}] metres")
+        if isinstance(noise_hold, bool) or not isinstance(noise_hold, int) or noise_hold < 1:
+            raise ValueError(f"noise_hold={noise_hold!r} must be an int >= 1")
+        self.action_noise, self.noise_hold = float(action_noise), noise_hold
+        self._noise, self._noise_age = np.zeros(2), noise_hold
         markers = [
             marker_disc(f"target_{name}", xy, TARGET_RADIUS, "0.55 0.55 0.55 0.45")
             for name, xy in zip(TARGET_NAMES, TARGETS, strict=True)
@@ -99,6 +148,15 @@ class PushingEnv(BoxTaskEnv):
         )
         self._targets = np.asarray(TARGETS)
         self._mode = -1
+        base = self.observation_space
+        lead = self.leash + 0.05  # the desired position is leashed to the rod (+ margin)
+        low = [-lead, -lead] + [-RELATIVE_CLIP] * 4 + [-1.0] * 4
+        high = [lead, lead] + [RELATIVE_CLIP] * 4 + [1.0] * 4
+        self.observation_space = spaces.Box(
+            np.concatenate([base.low, np.asarray(low, np.float32)]),
+            np.concatenate([base.high, np.asarray(high, np.float32)]),
+            dtype=np.float32,
+        )
 
     def reset(
         self, *, seed: int | None = None, options: dict[str, Any] | None = None
@@ -112,13 +170,30 @@ class PushingEnv(BoxTaskEnv):
         given = self._given_poses(options)
         self._reset_to(np.asarray(poses) if given is None else given)
         self._mode = -1
+        self._noise, self._noise_age = np.zeros(2), self.noise_hold
         poses = self.box_poses()
         return self._get_obs(poses), self._info(poses)[0]
 
     def step(self, action: Any) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
+        if self.action_noise > 0:
+            action = self._validate_action(action)  # ValueError before any state changes
+            if self._noise_age >= self.noise_hold:
+                self._noise = self.np_random.normal(0.0, self.action_noise, 2)
+                self._noise_age = 0
+            self._noise_age += 1
+            action = np.asarray(action, dtype=np.float64) + self._noise
         poses = self._advance(action)
         info, success = self._info(poses)
         return self._get_obs(poses), 1.0 if success else 0.0, success, False, info
+
+    def _get_obs(self, poses: np.ndarray | None = None) -> np.ndarray:
+        base = super()._get_obs(poses)
+        rod = base[2:4]
+        boxes = base[4:BASE_OBS_DIM].reshape(-1, 4)[:, :2]
+        offset = (boxes - rod).reshape(-1)
+        rel = np.clip(offset, -RELATIVE_CLIP, RELATIVE_CLIP)
+        fine = np.tanh(offset / RELATIVE_FINE)
+        return np.concatenate([base, base[:2] - rod, rel, fine]).astype(np.float32)
 
     def _info(self, poses: np.ndarray) -> tuple[dict[str, Any], bool]:
         # dist[b, t]: box b to target t

@@ -44,6 +44,7 @@ import math
 import numpy as np
 
 from demos.experts.base import ScriptedExpert
+from vfp_envs.pushing import BASE_OBS_DIM as PUSHING_BASE_OBS_DIM
 from vfp_envs.pushing import MODE_NAMES as PUSHING_MODE_NAMES
 from vfp_envs.pushing import NUM_MODES as PUSHING_MODES
 from vfp_envs.pushing import TARGETS
@@ -604,7 +605,12 @@ class PushingExpert(_SequentialPushExpert):
     def _plan(self, obs: np.ndarray, rng: np.random.Generator) -> None:
         first, target = divmod(self.mode, 2)
         plan = [(first, TARGETS[target]), (1 - first, TARGETS[1 - target])]
-        self._start_plan(obs, rng, plan)
+        self._start_plan(obs[:PUSHING_BASE_OBS_DIM], rng, plan)
+
+    def act(self, obs: np.ndarray) -> np.ndarray:
+        """The pushers read the absolute part of the observation (its first 12 entries; the
+        rod-relative features after it repeat what they compute themselves)."""
+        return super().act(np.asarray(obs)[:PUSHING_BASE_OBS_DIM])
 
 
 #: Goal slots inside the colour zones, per colour, in the order they are filled (back row
