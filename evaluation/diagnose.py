@@ -118,7 +118,7 @@ def diagnose(
     if not hasattr(policy, "encode"):
         return report
 
-    noise = policy.noise(len(idx), gen) * policy.config.noise_scale  # as at inference
+    noise = policy.start_noise(len(idx), gen)  # as at inference
     z_post = policy.encode(obs, act)
     z_prior = policy.sample_latent(obs, gen)
     dec_post = policy.decode(obs, z_post, noise=noise).numpy()

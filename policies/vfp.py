@@ -475,16 +475,16 @@ class VariationalFlowPolicy(Policy):
         err = self._flow_error(v, a0, a1)  # [K, B]
         if cfg.assign_at_zero:
             with torch.no_grad():  # E step on the inference path: one-step chunks from a0
+                m = 1 if cfg.assign_from_mean else cfg.assign_draws
                 if cfg.assign_from_mean:
-                    starts = [torch.zeros_like(a0)]
+                    e0 = torch.zeros_like(a0)
+                elif m == 1:
+                    e0 = a0
                 else:  # the sample's own a0, then fresh draws: the expected one-step error
-                    starts = [a0] + [torch.randn_like(a0) for _ in range(cfg.assign_draws - 1)]
-                e0 = torch.cat(starts)
-                cost = self._flow_error(
-                    self.decoder(e0, e0.new_zeros(len(e0)), s.repeat(len(starts), 1)), e0,
-                    a1.repeat(len(starts), 1, 1),
-                )  # fmt: skip
-                best = cost.view(k, len(starts), -1).mean(1).argmin(0)
+                    e0 = torch.cat([a0] + [torch.randn_like(a0) for _ in range(m - 1)])
+                s_e, a_e = (s, a1) if m == 1 else (s.repeat(m, 1), a1.repeat(m, 1, 1))
+                out = self.decoder(e0, e0.new_zeros(len(e0)), s_e)
+                best = self._flow_error(out, e0, a_e).view(k, m, -1).mean(1).argmin(0)
         else:
             best = err.detach().argmin(0)  # E step: the responsible expert per chunk
         weight = F.one_hot(best, k).to(err.dtype) * (1 - cfg.wta_epsilon) + cfg.wta_epsilon / k
@@ -543,11 +543,15 @@ class VariationalFlowPolicy(Policy):
 
     # ---- inference ------------------------------------------------------------------------
 
+    def start_noise(self, batch: int, generator: torch.Generator | None = None) -> Tensor:
+        """The one-step start ``a_0 ~ N(0, noise_scale^2 I)`` inference decodes from."""
+        return self.noise(batch, generator) * self.config.noise_scale
+
     def _sample(
         self, s: Tensor, generator: torch.Generator | None
     ) -> tuple[Tensor, dict[str, Tensor]]:
         z = self._prior_sample(s, generator)
-        a0 = self.noise(len(s), generator) * self.config.noise_scale
+        a0 = self.start_noise(len(s), generator)
         v, expert = self._velocity_at_zero(a0, s, z)
         return a0 + v, {"expert": expert, "latent": z}  # one Euler step, dt = 1
 
@@ -593,13 +597,10 @@ class VariationalFlowPolicy(Policy):
         generator: torch.Generator | None = None,
     ) -> Tensor:
         """One-step chunk for a given latent, full ``[B, horizon, action_dim]`` in env units;
-        ``noise`` is the start ``a_0`` as given (default: a draw scaled by ``noise_scale``)."""
+        ``noise`` is the start ``a_0`` as given (default: ``start_noise``)."""
         s = self.normalized_obs(obs)
         z = torch.as_tensor(z, device=self.device)
-        if noise is None:
-            a0 = self.noise(len(s), generator) * self.config.noise_scale
-        else:
-            a0 = noise.to(self.device)
+        a0 = self.start_noise(len(s), generator) if noise is None else noise.to(self.device)
         v, _ = self._velocity_at_zero(a0, s, z if self.categorical else z.float())
         return self.normalizer.unnormalize_action(a0 + v)
 

@@ -254,6 +254,27 @@ class _Pusher:
         self.index = -1
         self.goal = np.zeros(2)
 
+    def start(self, index: int, goal: np.ndarray) -> None:
+        self.index, self.goal = index, np.asarray(goal, dtype=np.float64)
+        self.prev_box: np.ndarray | None = None
+        self.steps = 0
+
+    @staticmethod
+    def boxes(obs: np.ndarray) -> np.ndarray:
+        return np.asarray(obs[4:], dtype=np.float64).reshape(-1, 4)[:, :2]
+
+    def _observe(self, obs: np.ndarray) -> tuple[np.ndarray, ...]:
+        """One step's reading: desired, rod, all boxes, this box and its velocity (the
+        difference of two observations); counts the step."""
+        desired = np.asarray(obs[:2], dtype=np.float64)
+        rod = np.asarray(obs[2:4], dtype=np.float64)
+        boxes = self.boxes(obs)
+        box = boxes[self.index]
+        velocity = np.zeros(2) if self.prev_box is None else box - self.prev_box
+        self.prev_box = box.copy()
+        self.steps += 1
+        return desired, rod, boxes, box, velocity
+
 
 class BoxPusher(_Pusher):
     """Pushes box ``index`` of a box task to ``goal``; ``act`` returns None once it is there."""
@@ -262,19 +283,13 @@ class BoxPusher(_Pusher):
         super().__init__(planner, GridPlanner(BOX_BOUNDS), speed)
 
     def start(self, index: int, goal: np.ndarray) -> None:
-        self.index, self.goal = index, np.asarray(goal, dtype=np.float64)
+        super().start(index, goal)
         self.phase = "approach"
         self.route: np.ndarray | None = None
         self.route_age = REPLAN_EVERY
-        self.prev_box: np.ndarray | None = None
         self.back_off_steps = 0
         self.box_path: np.ndarray | None = None
         self.box_clearance = BOX_CLEARANCES[0]
-        self.steps = 0
-
-    @staticmethod
-    def boxes(obs: np.ndarray) -> np.ndarray:
-        return np.asarray(obs[4:], dtype=np.float64).reshape(-1, 4)[:, :2]
 
     def _waypoint(self, boxes: np.ndarray) -> np.ndarray:
         """The box's next waypoint on its path to the goal. The path is kept while the box
@@ -315,13 +330,7 @@ class BoxPusher(_Pusher):
         )
 
     def act(self, obs: np.ndarray) -> np.ndarray | None:
-        desired = np.asarray(obs[:2], dtype=np.float64)
-        rod = np.asarray(obs[2:4], dtype=np.float64)
-        boxes = self.boxes(obs)
-        box = boxes[self.index]
-        velocity = np.zeros(2) if self.prev_box is None else box - self.prev_box
-        self.prev_box = box.copy()
-        self.steps += 1
+        desired, rod, boxes, box, velocity = self._observe(obs)
         if self.steps > MAX_PUSH_STEPS and self.phase != "back_off":
             return None  # stuck: give up on this push; the final pass comes back to it
         if self.phase == "back_off":
@@ -484,9 +493,7 @@ class FeedbackPusher(_Pusher):
         super().__init__(planner or TangentPlanner(), TangentPlanner(BOX_BOUNDS), speed)
 
     def start(self, index: int, goal: np.ndarray) -> None:
-        self.index, self.goal = index, np.asarray(goal, dtype=np.float64)
-        self.prev_box: np.ndarray | None = None
-        self.steps = 0
+        super().start(index, goal)
         #: "push" or "travel": what the last action did (for diagnostics; never read back).
         self.regime = "travel"
 
@@ -505,13 +512,7 @@ class FeedbackPusher(_Pusher):
         return _along(path, box, BOX_LOOKAHEAD)
 
     def act(self, obs: np.ndarray) -> np.ndarray | None:
-        desired = np.asarray(obs[:2], dtype=np.float64)
-        rod = np.asarray(obs[2:4], dtype=np.float64)
-        boxes = BoxPusher.boxes(obs)
-        box = boxes[self.index]
-        velocity = np.zeros(2) if self.prev_box is None else box - self.prev_box
-        self.prev_box = box.copy()
-        self.steps += 1
+        desired, rod, boxes, box, velocity = self._observe(obs)
         remaining = float(np.linalg.norm(self.goal - box))
         if remaining < GOAL_TOLERANCE or self.steps > MAX_PUSH_STEPS:
             return None
