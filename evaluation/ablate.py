@@ -7,13 +7,16 @@ import time
 from pathlib import Path
 from typing import Any
 
-from evaluation.compare import PROTOCOLS, ensure_dataset, train_policy
+from evaluation.compare import PROTOCOLS, TASK_POLICY_DEFAULTS, ensure_dataset, train_policy
 from evaluation.evaluate import EvalResult, evaluate
 
 
-def ablation_variants(num_experts=(1, 2, 4, 8), ot_weights=(0.01, 0.1, 1.0)) -> dict[str, dict]:
+def ablation_variants(
+    num_experts=(1, 2, 4, 8), ot_weights=(0.01, 0.1, 1.0), env_id: str | None = None
+) -> dict[str, dict]:
     """Variant label -> VFP config overrides (the full model first; duplicates of the default
-    configuration are dropped, so K = default is the full model itself)."""
+    configuration are dropped, so K = default is the full model itself); ``env_id`` sets the
+    task's default action horizon that the "actions per plan" variant departs from."""
     import policies
 
     default = policies.make_policy("vfp", obs_dim=1, action_dim=1, preset="d3il").config
@@ -28,6 +31,10 @@ def ablation_variants(num_experts=(1, 2, 4, 8), ot_weights=(0.01, 0.1, 1.0)) -> 
         "velocity prediction": {"prediction": "velocity"},
         "prior T=1": {"prior_temperature": 1.0},
     }
+    # The execution horizon: the task's default (TASK_POLICY_DEFAULTS; Avoiding 4) vs 8 / 4.
+    n_act = TASK_POLICY_DEFAULTS.get(env_id, {}).get("n_action_steps", default.n_action_steps)
+    other = 8 if n_act != 8 else 4
+    variants[f"{other} actions per plan"] = {"n_action_steps": other}
     for k in num_experts:
         if k != default.num_experts:
             variants[f"K={k}"] = {"num_experts": k}
@@ -57,7 +64,7 @@ def ablate(
     steps = train_steps or proto.steps_for("vfp")
     episodes = n_episodes or proto.n_eval_episodes
     out = Path(out)
-    variants = variants or ablation_variants()
+    variants = variants or ablation_variants(env_id=env_id)
     dataset_id = ensure_dataset(env_id, None, proto, env_kwargs)
     start = time.perf_counter()
     results: dict[str, EvalResult] = {}
@@ -67,7 +74,7 @@ def ablate(
         ckpt = out / "checkpoints" / slug
         _, dataset = train_policy(
             "vfp", dataset_id, ckpt, steps, seed=seed, batch_size=proto.batch_size, lr=proto.lr,
-            overrides=overrides, progress=progress, dataset=dataset,
+            overrides=overrides, progress=progress, dataset=dataset, env_id=env_id,
         )  # fmt: skip
         results[label] = evaluate(
             str(ckpt), env_id, n_episodes=episodes, seed=proto.eval_seed, progress=progress,

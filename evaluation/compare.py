@@ -64,6 +64,16 @@ DEFAULT_PROTOCOLS = {"vfp/MetaWorld-v0": "metaworld"}
 
 POLICY_LABELS = {"dp": "DP", "fp": "FlowPolicy", "fm": "FM", "vfp": "VFP"}
 
+#: Policy config defaults per task, for EVERY method alike (under explicit overrides), used by
+#: ``train_policy`` when it knows the task (``vfp compare``, ``quickstart``, ``ablate``,
+#: ``vfp train``). Avoiding executes 4 actions per plan instead of DP's usual 8: measured on
+#: 480 held-out episodes (seeds from 50000) with checkpoints trained at 8, DP (quickstart
+#: budget) 0.781 -> 0.821, VFP (quickstart budget) 0.902 -> 0.954 and VFP (paper protocol,
+#: seeds 0 / 1 / 2) 0.923 / 0.835 / 0.919 -> 0.985 / 0.938 / 0.954 (README, paper-protocol
+#: section). The action horizon is an evaluation setting shared by all methods, so a
+#: comparison never gives one method more closed-loop control than another.
+TASK_POLICY_DEFAULTS: dict[str, dict[str, Any]] = {"vfp/Avoiding-v0": {"n_action_steps": 4}}
+
 
 def ensure_dataset(
     env_id: str, dataset_id: str | None, protocol: Protocol, env_kwargs: dict | None = None
@@ -93,6 +103,14 @@ def ensure_dataset(
     return dataset_id
 
 
+def dataset_env_id(dataset_id: str) -> str | None:
+    """The env id a Minari dataset was recorded on (None if it names none)."""
+    import minari
+
+    spec = minari.load_dataset(dataset_id).env_spec
+    return None if spec is None else spec.id
+
+
 def _matches(dataset_id: str, protocol: Protocol) -> bool:
     """Whether a generated dataset has the protocol's demo count and generator seed."""
     import demos
@@ -118,16 +136,22 @@ def train_policy(
     overrides: dict[str, Any] | None = None,
     progress: bool = True,
     dataset: Any = None,
+    env_id: str | None = None,
 ):
-    """Train policy ``name`` on a Minari dataset; the EMA policy ends up in ``out``."""
+    """Train policy ``name`` on a Minari dataset; the EMA policy ends up in ``out``.
+
+    ``env_id`` (default: the dataset's own env) selects the task's ``TASK_POLICY_DEFAULTS``,
+    which ``overrides`` take precedence over."""
     import demos
     import policies
 
-    defaults = policies.make_policy(
-        name, obs_dim=1, action_dim=1, preset=preset, **(overrides or {})
-    )
+    if env_id is None:
+        env_id = dataset_env_id(dataset_id)
+    overrides = {**TASK_POLICY_DEFAULTS.get(env_id, {}), **(overrides or {})}
+    defaults = policies.make_policy(name, obs_dim=1, action_dim=1, preset=preset, **overrides)
     cfg = defaults.config
-    if dataset is None or (dataset.n_obs_steps, dataset.horizon) != (cfg.n_obs_steps, cfg.horizon):
+    windows = (cfg.n_obs_steps, cfg.horizon, cfg.n_action_steps)
+    if dataset is None or (dataset.n_obs_steps, dataset.horizon, dataset.n_action_steps) != windows:
         dataset = demos.SequenceDataset(
             dataset_id, n_obs_steps=cfg.n_obs_steps, horizon=cfg.horizon,
             n_action_steps=cfg.n_action_steps,
@@ -137,7 +161,7 @@ def train_policy(
     torch.manual_seed(seed)  # identical initial weights for the same seed
     policy = policies.make_policy(
         name, obs_dim=dataset.obs_dim, action_dim=dataset.action_dim, stats=dataset.stats,
-        preset=preset, **(overrides or {}),
+        preset=preset, **overrides,
     )  # fmt: skip
     train_cfg = policies.TrainConfig(
         steps=steps, batch_size=batch_size, lr=lr, seed=seed, device=device, progress=progress
@@ -324,6 +348,7 @@ def compare(
                     name, dataset_id, ckpt, proto.steps_for(name), seed=k, preset=preset,
                     batch_size=proto.batch_size, lr=proto.lr, device=device,
                     overrides=(overrides or {}).get(name), progress=progress, dataset=dataset,
+                    env_id=env_id,
                 )  # fmt: skip
                 trained.append(str(ckpt))
         timings[f"{name}_train_s"] = time.perf_counter() - t0

@@ -121,12 +121,16 @@ class VFPConfig(PolicyConfig):
     predict that expert by cross-entropy, and the prior ``p(k | s)`` learns ``q`` by
     ``KL(q || p)``; codes are then the experts (``num_codes`` is ignored). Applies to the
     categorical prior with MoE; otherwise chunks always go through the gate."""
-    prior_temperature: float = 0.25
+    prior_temperature: float = 0.5
     """Categorical prior: inference draws from ``softmax(logits / T)``; below 1 it sharpens the
     prior's choice where it is nearly decided (fewer expert switches between replans) and keeps
-    even splits even. Training is unaffected. Measured on one Avoiding checkpoint (quickstart
-    budget, 100 episodes): T = 1 / 0.5 / 0.25 / 0.1 gave success 0.49 / 0.64 / 0.68 / 0.79 and
-    entropy 0.81 / 0.74 / 0.72 / 0.48."""
+    even splits even. Training is unaffected. Measured on the current VFP (clean-chunk experts,
+    E step from a_0 = 0), Avoiding, 480 held-out episodes from seed 50000, 4 actions per plan:
+    T = 0.25 / 0.5 / 1.0 gave success 0.954 / 0.954 / 0.940 and entropy 0.72 / 0.86 / 0.92
+    (quickstart-budget checkpoint), paper-protocol seeds 0 / 1 / 2 at 0.25: 0.985 / 0.938 /
+    0.954 (entropy 0.72 / 0.69 / 0.76), at 0.5: 0.969 / 0.940 / 0.954 (0.86 / 0.86 / 0.87),
+    seed 1 at 1.0: 0.885 (0.92). Earlier (one-step assignment, velocity experts, quickstart
+    budget, 100 episodes) T = 1 / 0.5 / 0.25 / 0.1 gave 0.49 / 0.64 / 0.68 / 0.79 success."""
     assign_at_zero: bool = True
     """``assignment="best"``: pick the responsible expert by its error at ``t = 0`` - on the
     one-step inference path, the expert whose one-step chunk ``a_0 + v_k(a_0, 0, s)`` is closest

@@ -69,8 +69,13 @@ def test_vfp_ablate_end_to_end(tmp_path):
     assert main(["ablate", "--out", str(out), "--train-steps", "5", "--episodes", "2"]) == 0
     record = json.loads((out / "ablation.json").read_text())
     labels = set(record["variants"])
-    assert {"VFP", "w/o OT", "w/o MoE", "K=1", "K=2", "K=8"} <= labels
+    assert {"VFP", "w/o OT", "w/o MoE", "K=1", "K=2", "K=8", "8 actions per plan"} <= labels
     assert (out / "ablation.png").exists()
+    import policies  # the task's action horizon (4 on Avoiding) and the variant's 8
+
+    assert policies.load_policy(out / "checkpoints" / "vfp").config.n_action_steps == 4
+    variant = policies.load_policy(out / "checkpoints" / "8-actions-per-plan")
+    assert variant.config.n_action_steps == 8
 
 
 def test_compare_bad_input():
@@ -114,3 +119,23 @@ def test_kitchen_compare_reports_tasks_per_episode(tmp_path, capsys):
     result = json.loads((out / "results.json").read_text())["policies"]["vfp"]
     assert result["n_episodes"] == 1 and len(result["mode_counts"]) == 7
     assert result["reward_mean"] >= 0
+
+
+def test_task_defaults_apply_to_every_policy_and_yield_to_overrides(avoiding_dataset, tmp_path):
+    import policies
+    from evaluation.compare import TASK_POLICY_DEFAULTS, dataset_env_id, train_policy
+
+    assert dataset_env_id(avoiding_dataset) == "vfp/Avoiding-v0"
+    assert TASK_POLICY_DEFAULTS["vfp/Avoiding-v0"] == {"n_action_steps": 4}
+    tiny = {"mlp_width": 16, "mlp_depth": 1}
+    for name in ("dp", "fp", "vfp"):  # the task's action horizon, for every method alike
+        policy, dataset = train_policy(
+            name, avoiding_dataset, tmp_path / name, 1, overrides=tiny, progress=False
+        )
+        assert policy.config.n_action_steps == 4 and dataset.n_action_steps == 4
+        assert policies.load_policy(tmp_path / name).config.n_action_steps == 4
+    policy, dataset = train_policy(
+        "dp", avoiding_dataset, tmp_path / "explicit", 1,
+        overrides={**tiny, "n_action_steps": 8}, progress=False, dataset=dataset,
+    )  # fmt: skip
+    assert policy.config.n_action_steps == 8 and dataset.n_action_steps == 8  # not reused
