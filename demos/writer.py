@@ -296,7 +296,12 @@ def _install_namespaces(staging: Path, root: Path, dataset_id: str) -> None:
 #: (``--env-kwargs`` overrides them; evaluation never uses them). Pushing: DART-style 4 mm
 #: perturbations of the executed actions, the expert's clean actions recorded - on noise-free
 #: demonstrations DP learned the path but not the pushing feedback (success 0.00 -> 0.23).
-DEMO_ENV_KWARGS: dict[str, dict[str, Any]] = {"vfp/Pushing-v0": {"action_noise": 0.004}}
+#: Sorting: the same perturbations (DP on Sorting-4 with them and the rod-relative observation
+#: sorted 0.75 boxes per episode, 20 episodes; no Sorting policy has succeeded yet).
+DEMO_ENV_KWARGS: dict[str, dict[str, Any]] = {
+    "vfp/Pushing-v0": {"action_noise": 0.004},
+    "vfp/Sorting-v0": {"action_noise": 0.004},
+}
 
 
 def generate_dataset(

@@ -84,7 +84,7 @@ def test_sorting_modes_and_limits_scale_with_num_boxes():
         env = gym.make("vfp/Sorting-v0", num_boxes=n)
         u = env.unwrapped
         assert u.num_modes == modes == len(colour_sequences(n)) == len(set(u.mode_names))
-        assert env.observation_space.shape == (4 + 4 * n,) and u.max_episode_steps == limit
+        assert env.observation_space.shape == (6 + 8 * n,) and u.max_episode_steps == limit
         env.close()
     env = gym.make("vfp/Sorting-v0", num_boxes=2)
     env.reset(seed=0)
@@ -120,21 +120,88 @@ def test_pushing_observation_appends_rod_relative_features():
     env.close()
 
 
-def test_pushing_action_noise_perturbs_only_when_asked():
-    a = np.array([0.004, 0.004], np.float32)
-    finals = []
-    for kwargs in ({}, {"action_noise": 0.004}):
-        env = gym.make("vfp/Pushing-v0", **kwargs)
-        env.reset(seed=3)
-        for _ in range(10):
+@pytest.mark.parametrize("n", [2, 4, 6])
+def test_sorting_observation_appends_rod_relative_features(n):
+    env = gym.make("vfp/Sorting-v0", num_boxes=n)
+    env.reset(seed=1)
+    poses = env.unwrapped.box_poses()
+    poses[0] = [0.3, -0.25, 0.0]  # left of the rod's path, the others in their start slots
+    env.reset(seed=1, options={"box_poses": poses})
+    for _ in range(15):  # the rod moves left, toward box 0, to within the clip range
+        obs, *_ = env.step(np.array([-0.01, 0.0], np.float32))
+    base = 4 + 4 * n
+    assert 0.05 < abs(obs[base + 2]) < 0.1  # box 0's x offset is not clipped
+    assert obs.shape == env.observation_space.shape == (base + 2 + 4 * n,)
+    assert env.observation_space.contains(obs)
+    rod, boxes = obs[2:4], obs[4:base].reshape(n, 4)[:, :2]
+    np.testing.assert_allclose(obs[base : base + 2], obs[:2] - rod, atol=1e-6)
+    offset = (boxes - rod).reshape(-1)
+    np.testing.assert_allclose(
+        obs[base + 2 : base + 2 + 2 * n], np.clip(offset, -0.1, 0.1), atol=1e-6
+    )
+    np.testing.assert_allclose(obs[base + 2 + 2 * n :], np.tanh(offset / 0.02), atol=1e-6)
+    expert = demos.make_expert("vfp/Sorting-v0", {"num_boxes": n})
+    expert.reset(obs, np.random.default_rng(0), 0)  # the expert reads the absolute part
+    assert expert.act(obs).shape == (2,)
+    with pytest.raises(ValueError, match=f"does not hold {n} boxes"):
+        expert.act(obs[:-1])
+    env.close()
+
+
+@pytest.mark.parametrize(
+    ("env_id", "kwargs"), [("vfp/Pushing-v0", {}), ("vfp/Sorting-v0", {"num_boxes": 2})]
+)
+def test_action_noise_perturbs_only_when_asked(env_id, kwargs):
+    """The DART perturbation (shared by both box tasks) moves the desired position only when
+    asked, is drawn from the env's seed, redrawn every ``noise_hold`` steps and reset with it."""
+    a = np.array([0.002, 0.002], np.float32)
+
+    def desired_path(seed, **noise):
+        env = gym.make(env_id, **kwargs, **noise)
+        obs, _ = env.reset(seed=seed)
+        path = [obs[:2]]
+        for _ in range(6):
             obs, *_ = env.step(a)
-        finals.append(obs[:2])
+            path.append(obs[:2])
         env.close()
-    np.testing.assert_allclose(finals[0], np.array([0.525, -0.28]) + 10 * a, atol=1e-6)
-    assert np.abs(finals[1] - finals[0]).max() > 1e-4
-    for bad in ({"action_noise": -0.001}, {"action_noise": 0.05}, {"noise_hold": 0}):
-        with pytest.raises(ValueError):
-            gym.make("vfp/Pushing-v0", **bad)
+        return np.diff(np.asarray(path, np.float64), axis=0)  # per-step moves
+
+    clean = desired_path(3)
+    np.testing.assert_allclose(clean, np.tile(a, (6, 1)), atol=1e-6)
+    noisy = desired_path(3, action_noise=0.004)
+    assert np.abs(noisy - a).max() > 1e-4
+    np.testing.assert_array_equal(noisy, desired_path(3, action_noise=0.004))  # seeded
+    assert np.abs(noisy - desired_path(4, action_noise=0.004)).max() > 1e-4
+    held = desired_path(3, action_noise=0.004, noise_hold=3) - a
+    np.testing.assert_allclose(held[0], held[2], atol=1e-6)  # one draw per 3 steps
+    np.testing.assert_allclose(held[3], held[5], atol=1e-6)
+    assert np.abs(held[0] - held[3]).max() > 1e-4
+    for bad, value in (
+        ({"action_noise": -0.001}, "-0.001"),
+        ({"action_noise": 0.05}, "0.05"),
+        ({"action_noise": float("nan")}, "nan"),
+        ({"action_noise": "0.004"}, "'0.004'"),
+        ({"noise_hold": 0}, "0"),
+        ({"noise_hold": 2.0}, "2.0"),
+    ):
+        with pytest.raises(ValueError, match=f"{next(iter(bad))}={value}"):
+            gym.make(env_id, **kwargs, **bad)
+
+
+def test_pushing_expert_is_a_function_of_the_state():
+    """DAgger-style labelling needs the expert to be queryable at any state: a fresh expert
+    (same seed, so the same speed and goal jitter) acting once on any recorded state gives the
+    recorded action, also on states perturbed by the DART noise."""
+    env = gym.make("vfp/Pushing-v0", action_noise=0.004)
+    expert = demos.make_expert("vfp/Pushing-v0")
+    for seed, mode in ((0, 1), (1, 2)):
+        ep = demos.run_expert_episode(env, expert, seed=seed, mode=mode)
+        assert ep.success
+        for obs, action in zip(ep.observations[:-1], ep.actions, strict=True):
+            fresh = demos.make_expert("vfp/Pushing-v0")
+            fresh.reset(ep.observations[0], np.random.default_rng(seed), mode)
+            np.testing.assert_array_equal(fresh.act(obs), action)
+    env.close()
 
 
 def test_bad_box_poses_rejected():
@@ -180,7 +247,7 @@ def test_sorting_dataset_records_num_boxes(minari_root):
     assert env.unwrapped.num_boxes == 2
     env.close()
     ds = demos.SequenceDataset(summary.dataset_id, n_obs_steps=2, horizon=16)
-    assert ds[0]["obs"].shape == (2, 12)
+    assert ds[0]["obs"].shape == (2, 22)  # 4 + 4 n absolute, 2 + 4 n rod-relative
 
 
 def test_tangent_planner_routes_around_circles_deterministically():

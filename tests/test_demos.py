@@ -184,3 +184,19 @@ def test_pushing_demos_are_recorded_with_dart_noise_by_default(minari_root):
     )  # fmt: skip
     clean = json.loads((off.path / "generation_summary.json").read_text())
     assert clean["env_kwargs"] == {"action_noise": 0.0}
+
+
+def test_sorting_demos_are_recorded_with_dart_noise_by_default(minari_root):
+    """Sorting demos too: the executed actions are perturbed, the expert's clean ones recorded
+    (so the desired position does not move by the recorded action)."""
+    import json
+
+    summary = demos.generate_dataset(
+        "vfp/Sorting-v0", 1, seed=0, dataset_id="test/sort-dart-v0", progress=False, workers=1,
+        env_kwargs={"num_boxes": 2},
+    )  # fmt: skip
+    record = json.loads((summary.path / "generation_summary.json").read_text())
+    assert record["env_kwargs"] == {"action_noise": 0.004, "num_boxes": 2}
+    ep = next(demos.load_minari(summary.dataset_id).iterate_episodes())
+    moved = np.diff(ep.observations[:, :2], axis=0)
+    assert np.median(np.abs(moved - ep.actions)) > 1e-3  # 4 mm std perturbations

@@ -12,6 +12,7 @@ box-table friction 0.4, rod-box friction 0.1 (the rod's geom has contact priorit
 from __future__ import annotations
 
 import math
+import numbers
 from typing import Any
 
 import mujoco
@@ -19,7 +20,7 @@ import numpy as np
 from gymnasium import spaces
 
 from vfp_envs.base import SCENE_VISUAL_XML, TABLE_ASSET_XML
-from vfp_envs.rod import ROD_RADIUS, START_XY, RodTaskEnv
+from vfp_envs.rod import MAX_DELTA, ROD_RADIUS, START_XY, RodTaskEnv
 
 #: Half the edge length of every box, metres.
 BOX_HALF = 0.03
@@ -30,6 +31,14 @@ TIMESTEP, FRAME_SKIP = 0.0035, 10
 #: Largest distance of the desired position from the rod, per axis, metres: the desired
 #: position cannot run ahead while the rod is blocked by a box.
 LEASH = 0.03
+#: The rod-relative box offsets a task may append to its observation
+#: (``BoxTaskEnv.relative_features``) are clipped to this, metres (the push cone reaches
+#: 0.09 m from the box centre): their normalised range then spans the contact scale instead of
+#: the whole workspace.
+RELATIVE_CLIP = 0.1
+#: ... and repeated as ``tanh(offset / RELATIVE_FINE)``: about linear within +-1 cm, where the
+#: push steers (the expert's sideways correction is 1.8 mm of action per mm of box offset).
+RELATIVE_FINE = 0.02
 #: RGBA of the box colours the tasks use.
 COLOURS = {
     "red": "0.85 0.15 0.15 1",
@@ -123,11 +132,23 @@ class BoxTaskEnv(RodTaskEnv):
     Observation layout: ``[desired x, desired y, rod x, rod y]`` followed, per box in the
     order of ``box_names``, by ``[x, y, sin(yaw), cos(yaw)]`` (metres; yaw about the world z
     axis). Subclasses implement the start distribution, success and modes.
+
+    ``action_noise`` / ``noise_hold`` (both tasks' constructor arguments) perturb every action
+    before it is applied, for recording demonstrations only (DART, Laskey et al. 2017): a
+    normal draw of std ``action_noise`` metres per axis (default 0: none) from ``np_random``,
+    redrawn every ``noise_hold`` steps (default 1). Subclasses call :meth:`_perturb` in ``step`` and
+    :meth:`_reset_noise` in ``reset``.
     """
 
     leash = LEASH
     #: Readable name of every box, in observation order.
     box_names: tuple[str, ...] = ()
+    #: Append the rod-relative features after the ``4 + 4 n`` absolute values: desired - rod
+    #: (2), every box - rod clipped to ``RELATIVE_CLIP`` (2 n), then ``tanh((box - rod) /
+    #: RELATIVE_FINE)`` (2 n). A policy with per-dimension min-max normalisation cannot resolve
+    #: the millimetres pushing is a feedback on from absolute coordinates, whose range is the
+    #: whole workspace.
+    relative_features = False
 
     def __init__(
         self,
@@ -137,7 +158,17 @@ class BoxTaskEnv(RodTaskEnv):
         render_mode: str | None = None,
         width: int = 480,
         height: int = 480,
+        action_noise: float = 0.0,
+        noise_hold: int = 1,
     ) -> None:
+        if isinstance(action_noise, bool) or not isinstance(action_noise, numbers.Real):
+            raise ValueError(f"action_noise={action_noise!r} must be a number in [0, {MAX_DELTA}]")
+        if not (np.isfinite(action_noise) and 0.0 <= action_noise <= MAX_DELTA):
+            raise ValueError(f"action_noise={action_noise!r} must be in [0, {MAX_DELTA}] metres")
+        if isinstance(noise_hold, bool) or not isinstance(noise_hold, int) or noise_hold < 1:
+            raise ValueError(f"noise_hold={noise_hold!r} must be an int >= 1")
+        self.action_noise, self.noise_hold = float(action_noise), noise_hold
+        self._reset_noise()
         super().__init__(
             build_scene(model, box_colours, markers), FRAME_SKIP, render_mode, width, height
         )
@@ -150,9 +181,12 @@ class BoxTaskEnv(RodTaskEnv):
         x_min, x_max, y_min, y_max = self.workspace
         box_low = np.tile(np.array([x_min - 0.5, y_min - 0.5, -1, -1], dtype=np.float32), n)
         box_high = np.tile(np.array([x_max + 0.5, y_max + 0.5, 1, 1], dtype=np.float32), n)
-        self.observation_space = spaces.Box(
-            np.concatenate([low, box_low]), np.concatenate([high, box_high]), dtype=np.float32
-        )
+        low, high = np.concatenate([low, box_low]), np.concatenate([high, box_high])
+        if self.relative_features:
+            lead = self.leash + 0.05  # the desired position is leashed to the rod (+ margin)
+            rel = np.array([lead] * 2 + [RELATIVE_CLIP] * (2 * n) + [1.0] * (2 * n), np.float32)
+            low, high = np.concatenate([low, -rel]), np.concatenate([high, rel])
+        self.observation_space = spaces.Box(low, high, dtype=np.float32)
         self._desired: tuple[float, float] = START_XY
         self._box_adr = [
             int(self.model.jnt_qposadr[mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_JOINT, b)])
@@ -197,6 +231,22 @@ class BoxTaskEnv(RodTaskEnv):
             out[i] = qpos[adr], qpos[adr + 1], yaw_from_quat(*qpos[adr + 3 : adr + 7])
         return out
 
+    def _reset_noise(self) -> None:
+        """Forget the held perturbation: the next :meth:`_perturb` draws a new one."""
+        self._noise, self._noise_age = np.zeros(2), self.noise_hold
+
+    def _perturb(self, action: Any) -> Any:
+        """``action`` plus the DART perturbation (unchanged when ``action_noise`` is 0); a bad
+        action raises ``ValueError`` before any noise is drawn or state changes."""
+        if self.action_noise <= 0:
+            return action
+        action = self._validate_action(action)
+        if self._noise_age >= self.noise_hold:
+            self._noise = self.np_random.normal(0.0, self.action_noise, 2)
+            self._noise_age = 0
+        self._noise_age += 1
+        return np.asarray(action, dtype=np.float64) + self._noise
+
     def _advance(self, action: Any) -> np.ndarray:
         """Move the desired position, simulate one env step; the box poses after it."""
         self._ctrl[:] = self._move_desired(action)
@@ -210,7 +260,13 @@ class BoxTaskEnv(RodTaskEnv):
         obs[2:4] = self._qpos[:2]
         obs[4::4], obs[5::4] = poses[:, 0], poses[:, 1]
         obs[6::4], obs[7::4] = np.sin(poses[:, 2]), np.cos(poses[:, 2])
-        return obs.copy()
+        if not self.relative_features:
+            return obs.copy()
+        rod = obs[2:4]
+        offset = (obs[4:].reshape(-1, 4)[:, :2] - rod).reshape(-1)
+        rel = np.clip(offset, -RELATIVE_CLIP, RELATIVE_CLIP)
+        fine = np.tanh(offset / RELATIVE_FINE)
+        return np.concatenate([obs, obs[:2] - rod, rel, fine]).astype(np.float32)
 
     def render(self) -> np.ndarray | None:
         """Top-down ``rgb_array`` frame: boxes, targets, rod (black), desired position (orange)."""

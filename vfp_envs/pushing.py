@@ -5,10 +5,9 @@ from __future__ import annotations
 from typing import Any
 
 import numpy as np
-from gymnasium import spaces
 
 from vfp_envs.boxes import BoxTaskEnv, marker_disc
-from vfp_envs.rod import MAX_DELTA, START_XY
+from vfp_envs.rod import START_XY
 
 #: Target centres (x, y), metres (D3IL).
 TARGETS = ((0.42, 0.30), (0.63, 0.30))
@@ -22,15 +21,8 @@ TARGET_NAMES = ("left", "right")
 NUM_MODES = 4
 MODE_NAMES = tuple(f"{b} first->{t}" for b in BOXES for t in TARGET_NAMES)
 #: Size of the absolute part of the observation (desired, rod, two box poses); the
-#: rod-relative features follow it.
+#: rod-relative features (``BoxTaskEnv.relative_features``) follow it.
 BASE_OBS_DIM = 12
-#: The rod-relative box offsets of the observation are clipped to this, metres (the push
-#: cone reaches 0.09 m from the box centre): their normalised range then spans the contact
-#: scale instead of the whole workspace.
-RELATIVE_CLIP = 0.1
-#: ... and repeated as ``tanh(offset / RELATIVE_FINE)``: about linear within +-1 cm, where the
-#: push steers (the expert's sideways correction is 1.8 mm of action per mm of box offset).
-RELATIVE_FINE = 0.02
 
 
 def pushing_mode(box: int, target: int) -> int:
@@ -81,7 +73,7 @@ class PushingEnv(BoxTaskEnv):
     to the rod, what pushing is a feedback on: the desired position's lead over the rod (a few
     millimetres) and where each box sits against the rod at contact range. A policy with
     per-dimension min-max normalisation cannot resolve those millimetres from the absolute
-    coordinates, whose range is the whole workspace (``RELATIVE_CLIP``, ``RELATIVE_FINE``).
+    coordinates, whose range is the whole workspace (``BoxTaskEnv.relative_features``).
 
     ## Rewards and success
     Reward is 1.0 on the step that succeeds, 0 otherwise. The episode terminates with
@@ -124,6 +116,7 @@ class PushingEnv(BoxTaskEnv):
 
     num_modes = NUM_MODES
     mode_names = MODE_NAMES
+    relative_features = True
 
     def __init__(
         self,
@@ -133,30 +126,22 @@ class PushingEnv(BoxTaskEnv):
         action_noise: float = 0.0,
         noise_hold: int = 1,
     ) -> None:
-        if not (np.isfinite(action_noise) and 0.0 <= action_noise <= MAX_DELTA):
-            raise ValueError(f"action_noise={action_noise!r} must be in [0, {MAX_DELTA}] metres")
-        if isinstance(noise_hold, bool) or not isinstance(noise_hold, int) or noise_hold < 1:
-            raise ValueError(f"noise_hold={noise_hold!r} must be an int >= 1")
-        self.action_noise, self.noise_hold = float(action_noise), noise_hold
-        self._noise, self._noise_age = np.zeros(2), noise_hold
         markers = [
             marker_disc(f"target_{name}", xy, TARGET_RADIUS, "0.55 0.55 0.55 0.45")
             for name, xy in zip(TARGET_NAMES, TARGETS, strict=True)
         ]
         super().__init__(
-            "vfp_pushing", [("red", "red"), ("green", "green")], markers, render_mode, width, height
+            "vfp_pushing",
+            [("red", "red"), ("green", "green")],
+            markers,
+            render_mode,
+            width,
+            height,
+            action_noise,
+            noise_hold,
         )
         self._targets = np.asarray(TARGETS)
         self._mode = -1
-        base = self.observation_space
-        lead = self.leash + 0.05  # the desired position is leashed to the rod (+ margin)
-        low = [-lead, -lead] + [-RELATIVE_CLIP] * 4 + [-1.0] * 4
-        high = [lead, lead] + [RELATIVE_CLIP] * 4 + [1.0] * 4
-        self.observation_space = spaces.Box(
-            np.concatenate([base.low, np.asarray(low, np.float32)]),
-            np.concatenate([base.high, np.asarray(high, np.float32)]),
-            dtype=np.float32,
-        )
 
     def reset(
         self, *, seed: int | None = None, options: dict[str, Any] | None = None
@@ -170,30 +155,14 @@ class PushingEnv(BoxTaskEnv):
         given = self._given_poses(options)
         self._reset_to(np.asarray(poses) if given is None else given)
         self._mode = -1
-        self._noise, self._noise_age = np.zeros(2), self.noise_hold
+        self._reset_noise()
         poses = self.box_poses()
         return self._get_obs(poses), self._info(poses)[0]
 
     def step(self, action: Any) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
-        if self.action_noise > 0:
-            action = self._validate_action(action)  # ValueError before any state changes
-            if self._noise_age >= self.noise_hold:
-                self._noise = self.np_random.normal(0.0, self.action_noise, 2)
-                self._noise_age = 0
-            self._noise_age += 1
-            action = np.asarray(action, dtype=np.float64) + self._noise
-        poses = self._advance(action)
+        poses = self._advance(self._perturb(action))
         info, success = self._info(poses)
         return self._get_obs(poses), 1.0 if success else 0.0, success, False, info
-
-    def _get_obs(self, poses: np.ndarray | None = None) -> np.ndarray:
-        base = super()._get_obs(poses)
-        rod = base[2:4]
-        boxes = base[4:BASE_OBS_DIM].reshape(-1, 4)[:, :2]
-        offset = (boxes - rod).reshape(-1)
-        rel = np.clip(offset, -RELATIVE_CLIP, RELATIVE_CLIP)
-        fine = np.tanh(offset / RELATIVE_FINE)
-        return np.concatenate([base, base[:2] - rod, rel, fine]).astype(np.float32)
 
     def _info(self, poses: np.ndarray) -> tuple[dict[str, Any], bool]:
         # dist[b, t]: box b to target t

@@ -69,16 +69,25 @@ class SortingEnv(BoxTaskEnv):
     A wrong shape or a NaN/inf raises ``ValueError`` and leaves the simulator untouched.
 
     ## Observation space
-    `Box((4 + 4 * num_boxes,), float32)`: ``[desired x, desired y, rod x, rod y]``, then per box
-    ``[x, y, sin(yaw), cos(yaw)]`` - red boxes first (``red_0, red_1, ...``), then blue
-    (``blue_0, ...``); ``env.unwrapped.box_names`` lists the order.
+    `Box((6 + 8 * num_boxes,), float32)` (22 / 38 / 54 values for 2 / 4 / 6 boxes): ``[desired
+    x, desired y, rod x, rod y]``, then per box ``[x, y, sin(yaw), cos(yaw)]`` - red boxes first
+    (``red_0, red_1, ...``), then blue (``blue_0, ...``); ``env.unwrapped.box_names`` lists the
+    order - then the rod-relative features (``B = 4 + 4 * num_boxes``, n = ``num_boxes``):
 
-    | index          | observation              | unit |
-    |----------------|--------------------------|------|
-    | 0, 1           | desired x, y             | m    |
-    | 2, 3           | rod x, y                 | m    |
-    | 4 + 4i, 5 + 4i | box i x, y               | m    |
-    | 6 + 4i, 7 + 4i | box i sin(yaw), cos(yaw) | -    |
+    | index                  | observation                           | unit |
+    |------------------------|---------------------------------------|------|
+    | 0, 1                   | desired x, y                          | m    |
+    | 2, 3                   | rod x, y                              | m    |
+    | 4 + 4i, 5 + 4i         | box i x, y                            | m    |
+    | 6 + 4i, 7 + 4i         | box i sin(yaw), cos(yaw)              | -    |
+    | B, B + 1               | desired - rod, x, y                   | m    |
+    | B + 2 + 2i, B + 3 + 2i | box i - rod, x, y, clipped to +-0.1   | m    |
+    | B + 2 + 2n + 2i, + 1   | tanh((box i - rod) / 0.02), x, y      | -    |
+
+    Indices 0 to B - 1 are the layout every box task shares; the rest repeat, relative to the
+    rod, what pushing is a feedback on, as in ``vfp/Pushing-v0`` (``BoxTaskEnv.relative_features``).
+    DP (500 DART demos, 12,000 steps) sorted 0.75 boxes per Sorting-4 episode with them and
+    0.10 without (20 episodes each; 0.56 on 100 with them; no episode sorted all four).
 
     ## Rewards and success
     Reward per step = number of boxes that entered their zone for the first time on it (so
@@ -103,13 +112,19 @@ class SortingEnv(BoxTaskEnv):
     - ``num_boxes``: 2, 4 (default) or 6.
     - ``render_mode``: ``None`` or ``"rgb_array"`` (top-down camera, created lazily).
     - ``width``, ``height``: frame size in pixels (default 480 x 480).
+    - ``action_noise``, ``noise_hold``: DART-style perturbations of the executed actions, for
+      recording demonstrations only (as ``vfp/Pushing-v0``; ``BoxTaskEnv``); evaluate with the
+      default 0.
 
     ## Version history
-    - v0: initial release.
+    - v0: initial release; the rod-relative features (indices ``4 + 4 * num_boxes`` on) were
+      added to it on 2026-12-15 (datasets recorded before have ``4 + 4 * num_boxes`` values).
     """
 
     #: What an episode's return counts (``vfp compare`` reports its mean).
     return_label = "boxes sorted / episode"
+    #: The observation carries the rod-relative features (``BoxTaskEnv``).
+    relative_features = True
 
     def __init__(
         self,
@@ -117,6 +132,8 @@ class SortingEnv(BoxTaskEnv):
         render_mode: str | None = None,
         width: int = 480,
         height: int = 480,
+        action_noise: float = 0.0,
+        noise_hold: int = 1,
     ) -> None:
         if isinstance(num_boxes, bool) or num_boxes not in MAX_STEPS:
             raise ValueError(f"num_boxes={num_boxes!r} is not supported; expected one of 2, 4, 6")
@@ -128,7 +145,16 @@ class SortingEnv(BoxTaskEnv):
             marker_rect("zone_red", *RED_ZONE, "0.9 0.4 0.4 0.35"),
             marker_rect("zone_blue", *BLUE_ZONE, "0.4 0.5 0.9 0.35"),
         ]
-        super().__init__(f"vfp_sorting_{num_boxes}", boxes, markers, render_mode, width, height)
+        super().__init__(
+            f"vfp_sorting_{num_boxes}",
+            boxes,
+            markers,
+            render_mode,
+            width,
+            height,
+            action_noise,
+            noise_hold,
+        )
         self.colours = np.array([0] * half + [1] * half)
         self.sequences = colour_sequences(num_boxes)
         self.num_modes = len(self.sequences)
@@ -152,11 +178,12 @@ class SortingEnv(BoxTaskEnv):
         given = self._given_poses(options)
         self._reset_to(np.asarray(poses) if given is None else given)
         self._placed_boxes, self._steps = [], 0
+        self._reset_noise()
         poses = self.box_poses()
         return self._get_obs(poses), self._info(poses, False)[0]
 
     def step(self, action: Any) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
-        poses = self._advance(action)
+        poses = self._advance(self._perturb(action))
         self._steps += 1
         before = len(self._placed_boxes)
         inside = in_zone(poses[:, :2], self.colours)

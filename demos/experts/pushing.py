@@ -644,13 +644,23 @@ class SortingExpert(_SequentialPushExpert):
     def mode_names(self) -> tuple[str, ...]:
         return sequence_names(self.num_boxes)
 
-    def _plan(self, obs: np.ndarray, rng: np.random.Generator) -> None:
-        n = (len(obs) - 4) // 4
-        if n != self.num_boxes:
+    def _absolute(self, obs: np.ndarray) -> np.ndarray:
+        """The absolute part of a Sorting observation (``4 + 4 n`` values; the rod-relative
+        features after it, ``2 + 4 n`` values when present, repeat what the pushers compute)."""
+        n, base = self.num_boxes, 4 + 4 * self.num_boxes
+        if len(obs) not in (base, base + 2 + 4 * n):
             raise ValueError(
-                f"observation holds {n} boxes; this SortingExpert was made for "
-                f"num_boxes={self.num_boxes}"
+                f"observation of {len(obs)} values does not hold {n} boxes; this SortingExpert "
+                f"was made for num_boxes={n}"
             )
+        return np.asarray(obs)[:base]
+
+    def act(self, obs: np.ndarray) -> np.ndarray:
+        return super().act(self._absolute(obs))
+
+    def _plan(self, obs: np.ndarray, rng: np.random.Generator) -> None:
+        obs = self._absolute(obs)
+        n = self.num_boxes
         half = n // 2
         boxes = BoxPusher.boxes(obs)
         remaining = {0: list(range(half)), 1: list(range(half, n))}
