@@ -136,8 +136,8 @@ class BoxTaskEnv(RodTaskEnv):
     ``action_noise`` / ``noise_hold`` (both tasks' constructor arguments) perturb every action
     before it is applied, for recording demonstrations only (DART, Laskey et al. 2017): a
     normal draw of std ``action_noise`` metres per axis (default 0: none) from ``np_random``,
-    redrawn every ``noise_hold`` steps (default 1). Subclasses call :meth:`_perturb` in ``step`` and
-    :meth:`_reset_noise` in ``reset``.
+    redrawn every ``noise_hold`` steps (default 1). :meth:`_advance` applies it and
+    :meth:`_reset_to` forgets the held one, so subclasses need not.
     """
 
     leash = LEASH
@@ -222,6 +222,7 @@ class BoxTaskEnv(RodTaskEnv):
         self._desired = START_XY
         self.data.ctrl[:] = START_XY
         mujoco.mj_forward(self.model, self.data)
+        self._reset_noise()
 
     def box_poses(self) -> np.ndarray:
         """Pose of every box, ``[n, (x, y, yaw)]`` (metres, radians; a copy)."""
@@ -248,8 +249,9 @@ class BoxTaskEnv(RodTaskEnv):
         return np.asarray(action, dtype=np.float64) + self._noise
 
     def _advance(self, action: Any) -> np.ndarray:
-        """Move the desired position, simulate one env step; the box poses after it."""
-        self._ctrl[:] = self._move_desired(action)
+        """Move the desired position by ``action`` (plus the DART perturbation, if any), simulate
+        one env step; the box poses after it."""
+        self._ctrl[:] = self._move_desired(self._perturb(action))
         self._simulate_checked()
         return self.box_poses()
 

@@ -155,12 +155,11 @@ class PushingEnv(BoxTaskEnv):
         given = self._given_poses(options)
         self._reset_to(np.asarray(poses) if given is None else given)
         self._mode = -1
-        self._reset_noise()
         poses = self.box_poses()
         return self._get_obs(poses), self._info(poses)[0]
 
     def step(self, action: Any) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
-        poses = self._advance(self._perturb(action))
+        poses = self._advance(action)
         info, success = self._info(poses)
         return self._get_obs(poses), 1.0 if success else 0.0, success, False, info
 

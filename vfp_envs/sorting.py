@@ -178,12 +178,11 @@ class SortingEnv(BoxTaskEnv):
         given = self._given_poses(options)
         self._reset_to(np.asarray(poses) if given is None else given)
         self._placed_boxes, self._steps = [], 0
-        self._reset_noise()
         poses = self.box_poses()
         return self._get_obs(poses), self._info(poses, False)[0]
 
     def step(self, action: Any) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
-        poses = self._advance(self._perturb(action))
+        poses = self._advance(action)
         self._steps += 1
         before = len(self._placed_boxes)
         inside = in_zone(poses[:, :2], self.colours)
