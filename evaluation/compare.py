@@ -72,7 +72,8 @@ POLICY_LABELS = {"dp": "DP", "fp": "FlowPolicy", "fm": "FM", "vfp": "VFP"}
 #: seeds 0 / 1 / 2) 0.923 / 0.835 / 0.919 -> 0.985 / 0.938 / 0.954 (README, paper-protocol
 #: section). Pushing executes 2: the checkpoints of ``runs/pushing2`` (trained at 8), evaluated
 #: at 8 / 2 on its 25 contexts x 4 rollouts, DP 0.14 / 0.60, FlowPolicy 0.00 / 0.19, VFP
-#: 0.22 / 0.69 (README, Pushing section). The action horizon is an evaluation setting shared by
+#: 0.22 / 0.69; trained at 2 (``runs/pushing3``) DP 0.81, FlowPolicy 0.24, VFP 0.45 (README,
+#: Pushing section). The action horizon is an evaluation setting shared by
 #: all methods, so a comparison never gives one method more closed-loop control than another.
 TASK_POLICY_DEFAULTS: dict[str, dict[str, Any]] = {
     "vfp/Avoiding-v0": {"n_action_steps": 4},
