@@ -73,11 +73,15 @@ POLICY_LABELS = {"dp": "DP", "fp": "FlowPolicy", "fm": "FM", "vfp": "VFP"}
 #: section). Pushing executes 2: the checkpoints of ``runs/pushing2`` (trained at 8), evaluated
 #: at 8 / 2 on its 25 contexts x 4 rollouts, DP 0.14 / 0.60, FlowPolicy 0.00 / 0.19, VFP
 #: 0.22 / 0.69; trained at 2 (``runs/pushing3``) DP 0.81, FlowPolicy 0.24, VFP 0.45 (README,
-#: Pushing section). The action horizon is an evaluation setting shared by
-#: all methods, so a comparison never gives one method more closed-loop control than another.
+#: Pushing section). Sorting (the same rod and boxes) executes 2 as well: DP trained at 2 on
+#: the Sorting-4 demos, 100 episodes from seed 10000, boxes sorted per episode at 2 / 8 actions
+#: 1.17 / 0.86 (24,000 steps) and 0.65 / 0.54 (12,000 steps, state-feedback demos). The action
+#: horizon is an evaluation setting shared by all methods, so a comparison never gives one
+#: method more closed-loop control than another.
 TASK_POLICY_DEFAULTS: dict[str, dict[str, Any]] = {
     "vfp/Avoiding-v0": {"n_action_steps": 4},
     "vfp/Pushing-v0": {"n_action_steps": 2},
+    "vfp/Sorting-v0": {"n_action_steps": 2},
 }
 
 
