@@ -37,14 +37,15 @@ class PickAndPlaceExpert(ScriptedExpert):
     """Base of the bimanual experts: a sequence of (gripper, object) pick-and-place tasks.
 
     Phases of the working gripper, per task: above the object at ``travel_z``, down to
-    ``grasp_height`` above the object's origin, close, lift, measure the object's offset in
-    the hand, move so that the *object* (not the hand) lies above its place, descend to the
-    release height, open, rise. The other gripper waits at its park point (home x-y at
-    ``park_z``); a task starts once it is there. Waypoints are recomputed from the current
-    observation, so the expert follows where the objects really are; the hand moves in a
-    straight line at the episode's speed and slows down proportionally over the last ~2 cm of
-    each leg (``GAIN``); closing and opening end on the observed finger opening, not on a step
-    count. Noise per episode: the speed and a +-``GRASP_JITTER`` offset of each grasp point.
+    ``grasp_height`` above the object's origin, close, lift straight up from where the fingers
+    closed, measure the object's offset in the hand, move so that the *object* (not the hand)
+    lies above its place, descend to the release height, open, rise. The other gripper waits at
+    its park point (home x-y at ``park_z``); a task starts once it is there. Waypoints are
+    recomputed from the current observation, so the expert follows where the objects really are;
+    the hand moves in a straight line at the episode's speed and slows down proportionally over
+    the last ~2 cm of each leg (``GAIN``); closing and opening end on the observed finger
+    opening, not on a step count. Noise per episode: the speed and a +-``GRASP_JITTER`` offset
+    of each grasp point.
     """
 
     #: Pinch-centre height above the object's origin when grasping, metres.
@@ -68,6 +69,7 @@ class PickAndPlaceExpert(ScriptedExpert):
         self.grasp_jitter = rng.uniform(-GRASP_JITTER, GRASP_JITTER, size=(len(self.tasks), 2))
         self.task, self.phase = 0, 0
         self.offset = np.zeros(3)  # object origin relative to the pinch centre, once grasped
+        self.lift_xy: np.ndarray | None = None  # hand x-y where the fingers closed
 
     @staticmethod
     def _object(obs: np.ndarray, index: int) -> np.ndarray:
@@ -81,6 +83,10 @@ class PickAndPlaceExpert(ScriptedExpert):
         """(target pinch centre, grip command) of the current phase; None holds position."""
         obj = self._object(obs, self.tasks[self.task][1])
         grasp_xy = obj[:2] + self.grasp_jitter[self.task]
+        # The lift goes straight up from where the fingers closed: the held object moves with
+        # the hand (and may sit a few mm off-centre), so a waypoint recomputed from it would
+        # move with the hand and never be reached.
+        lift_xy = grasp_xy if self.lift_xy is None else self.lift_xy
         place_xy, release_z = self._place(obs, self.task)
         place_xy = place_xy - self.offset[:2]
         release_z -= self.offset[2]
@@ -88,7 +94,7 @@ class PickAndPlaceExpert(ScriptedExpert):
             (np.array([*grasp_xy, self.travel_z]), -1.0),  # 0 above the object, open
             (np.array([*grasp_xy, obj[2] + self.grasp_height]), -1.0),  # 1 down
             (None, 1.0),  # 2 close
-            (np.array([*grasp_xy, self.travel_z]), 1.0),  # 3 lift
+            (np.array([*lift_xy, self.travel_z]), 1.0),  # 3 lift
             (np.array([*place_xy, self.travel_z]), 1.0),  # 4 over the place
             (np.array([*place_xy, release_z]), 1.0),  # 5 down to the release height
             (None, -1.0),  # 6 open
@@ -129,6 +135,8 @@ class PickAndPlaceExpert(ScriptedExpert):
             else:
                 done = desired_open >= OPEN_WIDTH - CLOSED_EPS and actual_open >= OPENED
             if done:
+                if self.phase == 2:
+                    self.lift_xy = hand[:2].copy()
                 self.phase += 1
             return action.astype(np.float32)
         if self.phase == 3 and hand[2] > target[2] - 0.05:
@@ -139,6 +147,7 @@ class PickAndPlaceExpert(ScriptedExpert):
                 self.phase += 1
             elif self.task + 1 < len(self.tasks):  # next task; this gripper goes to its park
                 self.task, self.phase, self.offset = self.task + 1, 0, np.zeros(3)
+                self.lift_xy = None
         return action.astype(np.float32)
 
 
