@@ -217,3 +217,25 @@ def test_tubes_expert_recovers_from_perturbed_actions():
                 break
         assert info["is_success"], (seed, expert.task, expert.phase)
     env.close()
+
+
+def test_action_noise_moves_only_the_hands_and_rejects_bad_values():
+    """DART perturbations (demo recording): with ``action_noise`` a zero action moves the
+    desired hand positions, seeded by the env; the finger targets never move; bad values fail."""
+
+    def desired_after(steps: int, **kwargs) -> np.ndarray:
+        env = gym.make("vfp/TubesPlacement-v0", **kwargs)
+        obs, _ = env.reset(seed=3)
+        for _ in range(steps):
+            obs, *_ = env.step(np.zeros(8, dtype=np.float32))
+        env.close()
+        return obs[[0, 1, 2, 6, 8, 9, 10, 14]]
+
+    still = desired_after(5)
+    moved = desired_after(5, action_noise=0.002)
+    assert np.allclose(moved[[3, 7]], still[[3, 7]])  # finger targets: grip commands untouched
+    assert np.abs(moved - still)[[0, 1, 2, 4, 5, 6]].min() > 0
+    assert np.array_equal(moved, desired_after(5, action_noise=0.002))  # seeded
+    for bad in (-0.001, 0.01, float("nan"), True):
+        with pytest.raises(ValueError, match="action_noise"):
+            gym.make("vfp/TubesPlacement-v0", action_noise=bad)

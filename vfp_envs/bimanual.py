@@ -198,10 +198,15 @@ class BimanualEnv(MujocoTaskEnv):
         camera: ``"side"`` or ``"top"``.
         relative_obs: append the relative positions (see above); ``False`` gives the
             absolute-only layout of the first release.
+        action_noise, noise_hold: DART-style perturbations, for recording demonstrations
+            only: every step's position deltas (not the grip commands) get a normal draw of
+            std ``action_noise`` metres per axis (default 0: none, at most ``MAX_DELTA``)
+            from ``np_random``, redrawn every ``noise_hold`` steps (default 1).
     """
 
     #: Free bodies whose poses are observed, in observation order; set by subclasses.
     object_names: tuple[str, ...] = ()
+    noise_axes = (0, 1, 2, 4, 5, 6)  # both grippers' x, y, z deltas
     #: Name of the reset option that places the objects (``[n, 7]`` xyz + quaternion).
     poses_option: str = "object_poses"
     #: An object whose origin rises above this height is lifted; the first one lifted decides
@@ -218,8 +223,11 @@ class BimanualEnv(MujocoTaskEnv):
         height: int = 480,
         camera: str = "side",
         relative_obs: bool = True,
+        action_noise: float = 0.0,
+        noise_hold: int = 1,
     ) -> None:
         self.relative_obs = bool(relative_obs)
+        self._setup_noise(action_noise, noise_hold, MAX_DELTA)
         model = build_scene(self.scene_name, self.objects_xml())
         super().__init__(model, FRAME_SKIP, render_mode, width, height, camera)
         m = self.model
@@ -278,6 +286,7 @@ class BimanualEnv(MujocoTaskEnv):
         widths = self._option_array(options, "finger_openings", (2,), "half-opening, metres")
         self._reset_rig(grippers, poses if given is None else given, widths)
         self._mode = -1
+        self._reset_noise()
         return self._get_obs(), self._info()
 
     def step(self, action: Any) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
@@ -366,9 +375,9 @@ class BimanualEnv(MujocoTaskEnv):
         return value
 
     def _advance(self, action: Any) -> None:
-        """Validate ``action`` (``ValueError``, state untouched), move the desired positions
-        and finger openings, simulate one env step."""
-        values = np.asarray(self._validate_action(action)).reshape(2, 4)
+        """Validate ``action`` (``ValueError``, state untouched), add the DART perturbation (if
+        any), move the desired positions and finger openings, simulate one env step."""
+        values = np.asarray(self._validate_action(self._perturb(action))).reshape(2, 4)
         values[:, 3] = -values[:, 3] * FINGER_STEP  # +1 closes: the opening shrinks
         step = np.clip(values, -self._step_limit, self._step_limit)
         self._desired = np.clip(self._desired + step, self._ws_low, self._ws_high)

@@ -12,7 +12,6 @@ box-table friction 0.4, rod-box friction 0.1 (the rod's geom has contact priorit
 from __future__ import annotations
 
 import math
-import numbers
 from typing import Any
 
 import mujoco
@@ -141,6 +140,7 @@ class BoxTaskEnv(RodTaskEnv):
     """
 
     leash = LEASH
+    noise_axes = (0, 1)
     #: Readable name of every box, in observation order.
     box_names: tuple[str, ...] = ()
     #: Append the rod-relative features after the ``4 + 4 n`` absolute values: desired - rod
@@ -161,14 +161,7 @@ class BoxTaskEnv(RodTaskEnv):
         action_noise: float = 0.0,
         noise_hold: int = 1,
     ) -> None:
-        if isinstance(action_noise, bool) or not isinstance(action_noise, numbers.Real):
-            raise ValueError(f"action_noise={action_noise!r} must be a number in [0, {MAX_DELTA}]")
-        if not (np.isfinite(action_noise) and 0.0 <= action_noise <= MAX_DELTA):
-            raise ValueError(f"action_noise={action_noise!r} must be in [0, {MAX_DELTA}] metres")
-        if isinstance(noise_hold, bool) or not isinstance(noise_hold, int) or noise_hold < 1:
-            raise ValueError(f"noise_hold={noise_hold!r} must be an int >= 1")
-        self.action_noise, self.noise_hold = float(action_noise), noise_hold
-        self._reset_noise()
+        self._setup_noise(action_noise, noise_hold, MAX_DELTA)
         super().__init__(
             build_scene(model, box_colours, markers), FRAME_SKIP, render_mode, width, height
         )
@@ -231,22 +224,6 @@ class BoxTaskEnv(RodTaskEnv):
         for i, adr in enumerate(self._box_adr):
             out[i] = qpos[adr], qpos[adr + 1], yaw_from_quat(*qpos[adr + 3 : adr + 7])
         return out
-
-    def _reset_noise(self) -> None:
-        """Forget the held perturbation: the next :meth:`_perturb` draws a new one."""
-        self._noise, self._noise_age = np.zeros(2), self.noise_hold
-
-    def _perturb(self, action: Any) -> Any:
-        """``action`` plus the DART perturbation (unchanged when ``action_noise`` is 0); a bad
-        action raises ``ValueError`` before any noise is drawn or state changes."""
-        if self.action_noise <= 0:
-            return action
-        action = self._validate_action(action)
-        if self._noise_age >= self.noise_hold:
-            self._noise = self.np_random.normal(0.0, self.action_noise, 2)
-            self._noise_age = 0
-        self._noise_age += 1
-        return np.asarray(action, dtype=np.float64) + self._noise
 
     def _advance(self, action: Any) -> np.ndarray:
         """Move the desired position by ``action`` (plus the DART perturbation, if any), simulate

@@ -111,7 +111,9 @@ class TubesPlacementEnv(BimanualEnv):
 
     ## Arguments
     ``render_mode`` (``None`` / ``"rgb_array"``), ``width``, ``height``, ``camera``
-    (``"side"`` / ``"top"``), ``relative_obs`` (default ``True``: rows 30-44).
+    (``"side"`` / ``"top"``), ``relative_obs`` (default ``True``: rows 30-44), ``action_noise``
+    / ``noise_hold`` (DART-style perturbations of the hands' position deltas, for recording
+    demonstrations: ``vfp demos generate`` uses 2 mm; see :class:`vfp_envs.bimanual.BimanualEnv`).
 
     ## Version history
     - v0: initial release (tubes lying; standing tubes were not reliable, see the notes);
