@@ -198,24 +198,14 @@ def test_expert_succeeds_in_the_mode_asked(env_id, expert_cls):
 
 
 def test_tubes_expert_recovers_from_perturbed_actions():
-    """Its executed hand deltas perturbed by N(0, 1 mm) per axis per step (DART-style), the
+    """With the env's DART perturbations (1 mm per axis per step on the hand deltas) the
     expert still finishes: a grasp that ends a few mm off-centre must not stall the lift
-    (before the lift went straight up from the grasp, seeds 0 and 5 here never left it)."""
-    env = gym.make("vfp/TubesPlacement-v0")
-    for seed in (0, 5):
-        obs, _ = env.reset(seed=seed)
-        expert = demos.experts.TubesPlacementExpert()
-        expert.reset(obs, np.random.default_rng(seed), mode=seed % 4)
-        rng = np.random.default_rng(1000 + seed)
-        for _ in range(env.spec.max_episode_steps):
-            noise = rng.normal(0.0, 0.001, size=8)
-            noise[[3, 7]] = 0.0  # grip commands untouched
-            obs, _, terminated, truncated, info = env.step(
-                expert.act(obs) + noise.astype(np.float32)
-            )
-            if terminated or truncated:
-                break
-        assert info["is_success"], (seed, expert.task, expert.phase)
+    (before the lift went straight up from the grasp, it stalled there)."""
+    env = gym.make("vfp/TubesPlacement-v0", action_noise=0.001)
+    expert = demos.experts.TubesPlacementExpert()
+    for seed in (0, 1, 2, 3):
+        ep = demos.run_expert_episode(env, expert, seed=seed, mode=seed % 4)
+        assert ep.success, (seed, expert.task, expert.phase)
     env.close()
 
 
