@@ -299,8 +299,9 @@ def _install_namespaces(staging: Path, root: Path, dataset_id: str) -> None:
 #: Sorting: the same perturbations (DP on Sorting-4 with them and the rod-relative observation
 #: sorted 0.75 boxes per episode, 20 episodes; no Sorting policy has succeeded yet).
 #: TubesPlacement: 2 mm on the hands' position deltas (DP, quickstart budget: 0.02 -> 0.59 on
-#: 100 episodes from seed 10000; CupsNesting, not measured with them, stays noise-free).
+#: 100 episodes from seed 10000; 1 mm: 0.60). CupsNesting: 1 mm (DP 0.60; 2 mm 0.47).
 DEMO_ENV_KWARGS: dict[str, dict[str, Any]] = {
+    "vfp/CupsNesting-v0": {"action_noise": 0.001},
     "vfp/Pushing-v0": {"action_noise": 0.004},
     "vfp/Sorting-v0": {"action_noise": 0.004},
     "vfp/TubesPlacement-v0": {"action_noise": 0.002},
