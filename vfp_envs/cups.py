@@ -152,6 +152,9 @@ class CupsNestingEnv(BimanualEnv):
     - ``width``, ``height``: frame size in pixels (default 480 x 480).
     - ``camera``: ``"side"`` (default) or ``"top"``.
     - ``relative_obs``: rows 30-44 (default ``True``).
+    - ``action_noise``, ``noise_hold``: DART-style perturbations of the hands' position
+      deltas, for recording demonstrations (``vfp demos generate`` uses 1 mm; see
+      :class:`vfp_envs.bimanual.BimanualEnv`). Evaluation never perturbs.
 
     ## Version history
     - v0: initial release; 2026-12-15: relative rows 30-44 added (``relative_obs=False``
