@@ -200,3 +200,20 @@ def test_sorting_demos_are_recorded_with_dart_noise_by_default(minari_root):
     ep = next(demos.load_minari(summary.dataset_id).iterate_episodes())
     moved = np.diff(ep.observations[:, :2], axis=0)
     assert np.median(np.abs(moved - ep.actions)) > 1e-3  # 4 mm std perturbations
+
+
+@pytest.mark.parametrize(
+    ("env_id", "noise"), [("vfp/CupsNesting-v0", 0.001), ("vfp/TubesPlacement-v0", 0.002)]
+)
+def test_bimanual_demos_are_recorded_with_dart_noise_by_default(minari_root, env_id, noise):
+    """The bimanual demos perturb the executed hand deltas (CupsNesting 1 mm, TubesPlacement
+    2 mm) and record the expert's clean actions: the desired positions move by more than them."""
+    import json
+
+    summary = demos.generate_dataset(env_id, 1, seed=0, progress=False, workers=1)
+    record = json.loads((summary.path / "generation_summary.json").read_text())
+    assert record["env_kwargs"] == {"action_noise": noise}
+    ep = next(demos.load_minari(summary.dataset_id).iterate_episodes())
+    desired = ep.observations[:, [0, 1, 2, 8, 9, 10]]  # both grippers' desired x, y, z
+    off = np.diff(desired, axis=0) - ep.actions[:, [0, 1, 2, 4, 5, 6]]
+    assert np.median(np.abs(off)) == pytest.approx(0.674 * noise, rel=0.2)  # |N(0, s)| median
