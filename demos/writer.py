@@ -297,7 +297,7 @@ def _install_namespaces(staging: Path, root: Path, dataset_id: str) -> None:
 #: perturbations of the executed actions, the expert's clean actions recorded - on noise-free
 #: demonstrations DP learned the path but not the pushing feedback (success 0.00 -> 0.23).
 #: Sorting: the same perturbations (DP on Sorting-4 with them and the rod-relative observation
-#: sorted 0.75 boxes per episode, 20 episodes; no Sorting policy has succeeded yet).
+#: sorted 0.75 boxes per episode, 20 episodes; README: Sorting-4 results).
 #: TubesPlacement: 2 mm on the hands' position deltas (DP, quickstart budget: 0.02 -> 0.59 on
 #: 100 episodes from seed 10000; 1 mm: 0.60). CupsNesting: 1 mm (DP 0.60; 2 mm 0.47).
 DEMO_ENV_KWARGS: dict[str, dict[str, Any]] = {
