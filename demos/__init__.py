@@ -7,19 +7,19 @@
 from __future__ import annotations
 
 from demos.dataset import SequenceDataset, load_minari
-from demos.experts import EXPERTS, AvoidingExpert, ScriptedExpert, make_expert
+from demos.experts import AvoidingExpert, ScriptedExpert, expert_class, make_expert
 from demos.rollout import Episode, run_expert_episode
 from demos.writer import (
     GenerationSummary,
     dataset_path,
     datasets_root,
     default_dataset_id,
+    ensure_dataset,
     generate_dataset,
     write_dataset,
 )
 
 __all__ = [
-    "EXPERTS",
     "AvoidingExpert",
     "Episode",
     "GenerationSummary",
@@ -28,6 +28,8 @@ __all__ = [
     "dataset_path",
     "datasets_root",
     "default_dataset_id",
+    "ensure_dataset",
+    "expert_class",
     "generate_dataset",
     "load_minari",
     "make_expert",

@@ -5,7 +5,6 @@ from __future__ import annotations
 import contextlib
 import json
 import os
-import re
 import shutil
 import uuid
 import warnings
@@ -14,7 +13,6 @@ from collections.abc import Iterator, Sequence
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
 
 import gymnasium as gym
 import numpy as np
@@ -22,6 +20,7 @@ from tqdm.auto import tqdm
 
 import vfp_envs  # registers the vfp/ ids
 from demos.experts import make_expert
+from demos.io import swap_into_place
 from demos.rollout import Episode, run_expert_episode
 
 #: Below this many episodes one process is faster than starting workers.
@@ -29,19 +28,12 @@ PARALLEL_MIN_EPISODES = 400
 
 
 def default_dataset_id(env_id: str, env_kwargs: dict | None = None) -> str:
-    """``vfp/Avoiding-v0`` -> ``vfp/avoiding/scripted-v0``; Sorting carries its number of
-    boxes: ``vfp/Sorting-v0`` (``num_boxes=6``) -> ``vfp/sorting-6/scripted-v0`` (default 4),
-    Meta-World its task: ``Meta-World/MT1`` or ``vfp/MetaWorld-v0`` (``env_name=hammer``) ->
-    ``vfp/metaworld-hammer/scripted-v0``; CamelCase names are hyphenated:
-    ``vfp/CupsNesting-v0`` -> ``vfp/cups-nesting/scripted-v0``."""
+    """The task's default dataset (``TaskSpec.dataset_id``): ``vfp/Avoiding-v0`` ->
+    ``vfp/avoiding/scripted-v0``, ``vfp/Sorting-v0`` with ``num_boxes=6`` ->
+    ``vfp/sorting-6/scripted-v0``, ``Meta-World/MT1`` with ``env_name=hammer`` ->
+    ``vfp/metaworld-hammer/scripted-v0``."""
     env_id, env_kwargs = vfp_envs.resolve_env(env_id, env_kwargs)
-    base = env_id.split("/")[-1].rsplit("-v", 1)[0]
-    name = re.sub(r"(?<=[a-z])(?=[A-Z])", "-", base).lower()
-    if name == "sorting":
-        name += f"-{int(env_kwargs.get('num_boxes', 4))}"
-    if env_id == vfp_envs.METAWORLD_ENV_ID:
-        name = f"metaworld-{env_kwargs['env_name']}"
-    return f"vfp/{name}/scripted-v0"
+    return vfp_envs.task_spec(env_id).dataset_id(env_id, env_kwargs)
 
 
 def datasets_root() -> Path:
@@ -128,11 +120,7 @@ def collect_episodes(
     gym.make(env_id, **env_kwargs).close()  # bad arguments fail here, before any work
     expert = make_expert(env_id, env_kwargs)
     if mode is not None:
-        if not (isinstance(mode, int) and 0 <= mode < expert.num_modes):
-            raise ValueError(
-                f"--mode {mode!r} is not valid for {env_id}; valid modes are "
-                f"{expert.describe_modes()}"
-            )
+        mode = expert.check_mode(mode)
     if workers is None:
         workers = min(os.cpu_count() or 1, 2) if n_episodes >= PARALLEL_MIN_EPISODES else 1
     kept: list[Episode] = []
@@ -247,13 +235,9 @@ def write_dataset(
             (staging / dataset_id / name).write_text(text)
         _install_namespaces(staging, root, dataset_id)
         final.parent.mkdir(parents=True, exist_ok=True)
-        if final.exists():
-            trash = root / f".trash-{uuid.uuid4().hex}"
-            os.rename(final, trash)
-            os.rename(staging / dataset_id, final)
-            shutil.rmtree(trash, ignore_errors=True)
-        else:
-            os.rename(staging / dataset_id, final)
+        previous = swap_into_place(staging / dataset_id, final)
+        if previous is not None:
+            shutil.rmtree(previous, ignore_errors=True)
     finally:
         shutil.rmtree(staging, ignore_errors=True)
     return final
@@ -292,22 +276,6 @@ def _install_namespaces(staging: Path, root: Path, dataset_id: str) -> None:
             shutil.copyfile(staging / rel, root / rel)
 
 
-#: Env arguments demonstrations are recorded with, per env id, unless given otherwise
-#: (``--env-kwargs`` overrides them; evaluation never uses them). Pushing: DART-style 4 mm
-#: perturbations of the executed actions, the expert's clean actions recorded - on noise-free
-#: demonstrations DP learned the path but not the pushing feedback (success 0.00 -> 0.23).
-#: Sorting: the same perturbations (DP on Sorting-4 with them and the rod-relative observation
-#: sorted 0.75 boxes per episode, 20 episodes; README: Sorting-4 results).
-#: TubesPlacement: 2 mm on the hands' position deltas (DP, quickstart budget: 0.02 -> 0.59 on
-#: 100 episodes from seed 10000; 1 mm: 0.60). CupsNesting: 1 mm (DP 0.60; 2 mm 0.47).
-DEMO_ENV_KWARGS: dict[str, dict[str, Any]] = {
-    "vfp/CupsNesting-v0": {"action_noise": 0.001},
-    "vfp/Pushing-v0": {"action_noise": 0.004},
-    "vfp/Sorting-v0": {"action_noise": 0.004},
-    "vfp/TubesPlacement-v0": {"action_noise": 0.002},
-}
-
-
 def generate_dataset(
     env_id: str,
     n_episodes: int,
@@ -323,7 +291,7 @@ def generate_dataset(
     dataset; see the CLI ``vfp demos generate``. Returns a summary (kept/dropped, mode
     histogram, location). ``Meta-World/MT1`` is resolved to ``vfp/MetaWorld-v0``."""
     env_id, env_kwargs = vfp_envs.resolve_env(env_id, env_kwargs)
-    env_kwargs = {**DEMO_ENV_KWARGS.get(env_id, {}), **env_kwargs}
+    env_kwargs = vfp_envs.task_spec(env_id).demo_kwargs(env_kwargs)
     dataset_id = dataset_id or default_dataset_id(env_id, env_kwargs)
     _check_dataset_id(dataset_id)
     if dataset_path(dataset_id).exists() and not overwrite:
@@ -337,8 +305,9 @@ def generate_dataset(
     env = gym.make(env_id, **env_kwargs)
     names = tuple(env.unwrapped.mode_names)
     clearance = None
-    if hasattr(env.unwrapped, "observation_clearance"):  # tasks with obstacles
-        clearance = min(env.unwrapped.observation_clearance(ep.observations) for ep in episodes)
+    if isinstance(env.unwrapped, vfp_envs.MultiModalTask):
+        clearances = [env.unwrapped.observation_clearance(ep.observations) for ep in episodes]
+        clearance = None if None in clearances else min(clearances, default=None)
     env.close()
     counts = Counter(ep.final_mode for ep in episodes)
     summary = GenerationSummary(
@@ -368,3 +337,42 @@ def generate_dataset(
         dataset_id, env_id, episodes, overwrite, {"generation_summary.json": record}, env_kwargs
     )
     return summary
+
+
+def ensure_dataset(
+    env_id: str,
+    n_demos: int,
+    seed: int = 0,
+    dataset_id: str | None = None,
+    env_kwargs: dict | None = None,
+) -> str:
+    """The id of a dataset of ``n_demos`` demos of ``env_id`` from generator ``seed``, generated
+    if absent.
+
+    An explicit ``dataset_id`` is used as it is (generated with ``n_demos`` / ``seed`` if it does
+    not exist). Without one, the task's default dataset is used only when it holds exactly
+    ``n_demos`` demos from ``seed``; otherwise ``vfp/<task>/scripted-<n>-vN`` is (so a 480-demo
+    budget never trains silently on the 200-demo default set, whichever was made first).
+    """
+    if dataset_id is None:
+        dataset_id = default_dataset_id(env_id, env_kwargs)
+        if dataset_path(dataset_id).exists() and not _generated_with(dataset_id, n_demos, seed):
+            stem, _, version = dataset_id.rpartition("-v")
+            dataset_id = f"{stem}-{n_demos}-v{version}"
+    if not dataset_path(dataset_id).exists():
+        summary = generate_dataset(
+            env_id, n_demos, seed=seed, dataset_id=dataset_id, env_kwargs=env_kwargs
+        )
+        print(summary.format().split("\n  mode")[0])
+    else:
+        print(f"using dataset {dataset_id} ({dataset_path(dataset_id)})")
+    return dataset_id
+
+
+def _generated_with(dataset_id: str, n_demos: int, seed: int) -> bool:
+    """Whether a generated dataset holds ``n_demos`` demos from generator ``seed``."""
+    summary = dataset_path(dataset_id) / "generation_summary.json"
+    if not summary.exists():
+        return False
+    record = json.loads(summary.read_text())
+    return record.get("kept") == n_demos and record.get("seed") == seed

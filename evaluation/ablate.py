@@ -7,7 +7,6 @@ import time
 from pathlib import Path
 from typing import Any
 
-from evaluation.compare import PROTOCOLS, TASK_POLICY_DEFAULTS, ensure_dataset, train_policy
 from evaluation.evaluate import EvalResult, evaluate
 
 
@@ -18,6 +17,7 @@ def ablation_variants(
     configuration are dropped, so K = default is the full model itself); ``env_id`` sets the
     task's default action horizon that the "actions per plan" variant departs from."""
     import policies
+    import vfp_envs
 
     default = policies.make_policy("vfp", obs_dim=1, action_dim=1, preset="d3il").config
     variants: dict[str, dict[str, Any]] = {
@@ -26,13 +26,14 @@ def ablation_variants(
         "w/o MoE": {"use_moe": False},
         # This project's design choices, each undone on its own.
         "gate routing": {"assignment": "gate"},
-        "assign at random t": {"assign_at_zero": False},
-        "assign from noise draw": {"assign_from_mean": False},
+        "assign at random t": {"e_step": "random_t"},
+        "assign from noise draw": {"e_step": "draw_at_zero"},
         "velocity prediction": {"prediction": "velocity"},
         "prior T=1": {"prior_temperature": 1.0},
     }
-    # The execution horizon: the task's default (TASK_POLICY_DEFAULTS; Avoiding 4) vs 8 / 4.
-    n_act = TASK_POLICY_DEFAULTS.get(env_id, {}).get("n_action_steps", default.n_action_steps)
+    # The execution horizon: the task's (TaskSpec.n_action_steps; Avoiding 4) vs 8 / 4.
+    task_n_act = vfp_envs.task_spec(env_id).n_action_steps if env_id is not None else None
+    n_act = task_n_act or default.n_action_steps
     other = 8 if n_act != 8 else 4
     variants[f"{other} actions per plan"] = {"n_action_steps": other}
     for k in num_experts:
@@ -57,7 +58,9 @@ def ablate(
     """Train every variant with the quickstart budget (or ``train_steps``), evaluate all on
     the same seeds, print one table and write ``ablation.json`` and ``ablation.png``.
     ``env_kwargs`` are the env's arguments (demos and rollouts)."""
+    import demos
     import vfp_envs
+    from policies import PROTOCOLS, train_policy
 
     env_id, env_kwargs = vfp_envs.resolve_env(env_id, env_kwargs)
     proto = PROTOCOLS["quickstart"]
@@ -65,7 +68,7 @@ def ablate(
     episodes = n_episodes or proto.n_eval_episodes
     out = Path(out)
     variants = variants or ablation_variants(env_id=env_id)
-    dataset_id = ensure_dataset(env_id, None, proto, env_kwargs)
+    dataset_id = demos.ensure_dataset(env_id, proto.n_demos, proto.demo_seed, None, env_kwargs)
     start = time.perf_counter()
     results: dict[str, EvalResult] = {}
     dataset = None
@@ -73,8 +76,8 @@ def ablate(
         slug = label.lower().replace("/", "").replace(" ", "-").replace("=", "")
         ckpt = out / "checkpoints" / slug
         _, dataset = train_policy(
-            "vfp", dataset_id, ckpt, steps, seed=seed, batch_size=proto.batch_size, lr=proto.lr,
-            overrides=overrides, progress=progress, dataset=dataset, env_id=env_id,
+            "vfp", dataset_id, ckpt, steps, seed=seed, protocol=proto, overrides=overrides,
+            progress=progress, dataset=dataset, env_id=env_id,
         )  # fmt: skip
         results[label] = evaluate(
             str(ckpt), env_id, n_episodes=episodes, seed=proto.eval_seed, progress=progress,

@@ -1,10 +1,16 @@
-"""The ``vfp`` command line: parses arguments and dispatches to the packages' functions."""
+"""The ``vfp`` command line: parses arguments and dispatches to the packages' functions.
+
+Built on argparse: the options of ``vfp compare`` are the fields of ``CompareConfig`` and take
+their defaults from it, so the dataclass stays the one source of the defaults.
+"""
 
 from __future__ import annotations
 
 import argparse
 import sys
 from pathlib import Path
+
+from evaluation.compare import CompareConfig
 
 
 def _env_kwargs(pairs: list[str] | None) -> dict:
@@ -48,46 +54,20 @@ def cmd_demos_plot(args: argparse.Namespace) -> int:
     return 0
 
 
-class _ExpertAgent:
-    """A scripted expert behind the rollout-agent interface of ``record_video``
-    (``reset(mask)``, ``act(obs[1, D]) -> [1, A]``): episode ``j`` draws its mode and noise
-    from ``seed + j``, as ``run_expert_episode`` does."""
-
-    def __init__(self, expert, seed: int, mode: int | None) -> None:
-        self.expert, self.seed, self.mode = expert, seed, mode
-        self.episode, self.fresh = -1, False
-
-    def reset(self, mask) -> None:
-        self.episode += 1
-        self.fresh = True
-
-    def act(self, obs):
-        import numpy as np
-
-        if self.fresh:
-            rng = np.random.default_rng(self.seed + self.episode)
-            self.expert.reset(obs[0], rng, self.mode)
-            self.fresh = False
-        return self.expert.act(obs[0])[None]
-
-
 def cmd_demos_video(args: argparse.Namespace) -> int:
-    import demos
+    from evaluation.evaluate import ExpertAgent
     from evaluation.video import record_video
 
     env_kwargs = _env_kwargs(args.env_kwargs)
-    expert = demos.make_expert(args.env_id, env_kwargs)
-    if args.mode is not None and not 0 <= args.mode < expert.num_modes:
-        raise ValueError(
-            f"--mode {args.mode!r} is not valid for {args.env_id}; valid modes are "
-            f"{expert.describe_modes()}"
-        )
+    agent = ExpertAgent(
+        args.env_id, 1, args.seed, env_kwargs, mode=args.mode, seed_per_episode=True
+    )
     if args.episodes < 1:
         raise ValueError(f"--episodes must be a positive number of episodes, got {args.episodes}")
     name = args.env_id.replace("/", "_") + ".mp4"
     out = args.out or Path("runs") / "videos" / name
     path = record_video(
-        _ExpertAgent(expert, args.seed, args.mode),
+        agent,
         args.env_id,
         out,
         n_episodes=args.episodes,
@@ -127,15 +107,16 @@ def _train_dataset(args: argparse.Namespace) -> str:
 
 
 def cmd_train(args: argparse.Namespace) -> int:
-    from evaluation.compare import train_policy
+    from policies import train_policy
 
-    policy, _ = train_policy(
+    train_policy(
         args.policy,
         _train_dataset(args),
         args.out,
         steps=args.steps,
         seed=args.seed,
         preset=args.preset,
+        protocol=args.protocol,
         batch_size=args.batch_size,
         lr=args.lr,
         resume=args.resume,
@@ -177,9 +158,9 @@ def cmd_compare(args: argparse.Namespace) -> int:
             raise ValueError(f"--checkpoints expects policy=DIR[,DIR...], got {item!r}")
         name, dirs = item.split("=", 1)
         checkpoints[name] = dirs.split(",")
-    compare(
-        env_id=args.env or "vfp/Avoiding-v0",
-        policies=policy_names,
+    config = CompareConfig(
+        env_id=args.env or CompareConfig.env_id,
+        policies=tuple(policy_names),
         protocol=args.protocol,
         train_seeds=args.train_seeds,
         train_steps=args.train_steps,
@@ -193,6 +174,7 @@ def cmd_compare(args: argparse.Namespace) -> int:
         env_kwargs=_env_kwargs(args.env_kwargs),
         rollouts_per_context=args.rollouts_per_context,
     )
+    print(compare(config).format())
     return 0
 
 
@@ -205,7 +187,7 @@ def _compare_suite(args: argparse.Namespace, policy_names: list[str]) -> int:
     ):  # fmt: skip
         if value is not None:
             raise ValueError(f"{flag} cannot be given with --suite: each task sets its own")
-    out = args.out if args.out != Path("runs/compare") else Path("runs") / args.suite
+    out = args.out if args.out != Path(CompareConfig.out) else Path("runs") / args.suite
     compare_suite(
         args.suite, policies=policy_names, out=out, protocol=args.protocol,
         train_seeds=args.train_seeds, train_steps=args.train_steps, preset=args.preset,
@@ -246,10 +228,12 @@ def cmd_ablate(args: argparse.Namespace) -> int:
 def cmd_quickstart(args: argparse.Namespace) -> int:
     from evaluation.quickstart import quickstart
 
-    quickstart(out=args.out, train_steps=args.train_steps, n_episodes=args.episodes)
+    report = quickstart(out=args.out, train_steps=args.train_steps, n_episodes=args.episodes)
+    print(report.format())
     return 0
 
 
+POLICY_HELP = "dp | fp | fm | vfp, or module:Class of a policy of your own package"
 ENV_KWARGS_HELP = (
     "the env's arguments, e.g. num_boxes=6 (Sorting) or env_name=hammer (Meta-World/MT1 or "
     "vfp/MetaWorld-v0); values are read as JSON when they parse"
@@ -302,14 +286,15 @@ def build_parser() -> argparse.ArgumentParser:
     v.set_defaults(func=cmd_demos_video)
 
     t = sub.add_parser("train", help="train one policy on a Minari dataset")
-    t.add_argument("--policy", required=True, help="dp | fp | fm | vfp")
+    t.add_argument("--policy", required=True, help=POLICY_HELP)
     t.add_argument("--dataset", default=None, help="Minari dataset id")
     t.add_argument("--env", default=None, help="instead of --dataset: the env's default dataset")
     _add_env_kwargs(t)
     t.add_argument("--preset", default="d3il", help="d3il | paper")
-    t.add_argument("--steps", type=int, default=6000)
-    t.add_argument("--batch-size", type=int, default=256)
-    t.add_argument("--lr", type=float, default=1e-4, help="peak AdamW learning rate")
+    t.add_argument("--protocol", default="quickstart", help="budget the defaults come from")
+    t.add_argument("--steps", type=int, default=None, help="default: the protocol's")
+    t.add_argument("--batch-size", type=int, default=None, help="default: the protocol's")
+    t.add_argument("--lr", type=float, default=None, help="peak AdamW lr; default: protocol's")
     t.add_argument("--seed", type=int, default=0)
     t.add_argument("--out", type=Path, required=True, help="checkpoint directory")
     t.add_argument("--resume", action="store_true", help="continue from --out's train state")
@@ -329,23 +314,27 @@ def build_parser() -> argparse.ArgumentParser:
     e.set_defaults(func=cmd_eval)
 
     c = sub.add_parser("compare", help="train and compare policies on the same seeds")
-    c.add_argument("--env", default=None, help="default vfp/Avoiding-v0")
+    c.add_argument("--env", default=None, help=f"default {CompareConfig.env_id}")
     c.add_argument(
         "--suite", default=None,
         help="instead of --env: every task of a Meta-World group, one table per group "
         "(metaworld-easy | metaworld-medium | metaworld-hard | metaworld-very-hard | metaworld)",
     )  # fmt: skip
-    c.add_argument("--policies", default="dp,fp,vfp")
+    c.add_argument(
+        "--policies",
+        default=",".join(CompareConfig.policies),
+        help="comma-separated; " + POLICY_HELP,
+    )
     c.add_argument(
         "--protocol", default=None,
-        help="quickstart | paper | metaworld (default: metaworld for Meta-World, else quickstart)",
+        help="quickstart | paper | metaworld (default: the task's; metaworld for Meta-World)",
     )  # fmt: skip
     c.add_argument("--train-seeds", type=int, default=None)
     c.add_argument("--train-steps", type=int, default=None)
     c.add_argument("--checkpoints", nargs="*", metavar="POLICY=DIR[,DIR]")
     c.add_argument("--video", action="store_true", help="write a short mp4 per policy")
-    c.add_argument("--out", type=Path, default=Path("runs/compare"), help="(suite: runs/SUITE)")
-    c.add_argument("--preset", default="d3il")
+    c.add_argument("--out", type=Path, default=Path(CompareConfig.out), help="(suite: runs/SUITE)")
+    c.add_argument("--preset", default=CompareConfig.preset)
     c.add_argument("--dataset", default=None, help="default vfp/<task>/scripted-v0")
     c.add_argument("--episodes", type=int, default=None, help="evaluation rollouts")
     c.add_argument("--device", default=None)

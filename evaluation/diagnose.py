@@ -118,7 +118,7 @@ def diagnose(
     if not hasattr(policy, "encode"):
         return report
 
-    noise = policy.start_noise(len(idx), gen)  # as at inference
+    noise = policy.noise(len(idx), gen)  # a_0 ~ N(0, I), as at inference
     z_post = policy.encode(obs, act)
     z_prior = policy.sample_latent(obs, gen)
     dec_post = policy.decode(obs, z_post, noise=noise).numpy()
@@ -210,19 +210,20 @@ def diagnose(
 
 def _decision_alignment(env_id, current_obs, modes, experts) -> dict[str, Any] | None:
     """NMI between the argmax expert and the *local* decision (e.g. which gap of the next row)
-    at each decision point, for envs that define ``decision_point(obs, mode)``."""
+    at each decision point, for tasks that answer ``decision_point(obs, mode)``."""
     if env_id is None:
         return None
     import gymnasium as gym
 
-    import vfp_envs  # noqa: F401
+    import vfp_envs
 
     env = gym.make(env_id)
-    fn = getattr(env.unwrapped, "decision_point", None)
+    task = vfp_envs.task_of(env)
+    answers = [task.decision_point(o, int(m)) for o, m in zip(current_obs, modes, strict=True)]
     env.close()
-    if fn is None:
+    if not answers or any(a is None for a in answers):
         return None
-    points = np.array([fn(o, int(m)) for o, m in zip(current_obs, modes, strict=True)])
+    points = np.array(answers)
     out = {}
     for point in np.unique(points[:, 0]):
         sel = (points[:, 0] == point) & (points[:, 1] >= 0)

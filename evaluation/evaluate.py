@@ -114,16 +114,30 @@ class _ErrorGuard(gym.Wrapper):
 
 
 class ExpertAgent:
-    """A task's scripted expert as a batched agent (one expert per env, modes drawn)."""
+    """A task's scripted expert as a batched rollout agent (``reset(mask)``, ``act(obs)``), one
+    expert per env.
+
+    Each episode's mode is ``mode``, or drawn; the draws come from one generator seeded with
+    ``seed``, or with ``seed_per_episode`` from ``seed + j`` for the ``j``-th episode started
+    (as ``demos.run_expert_episode`` seeds episode ``j``; the videos of ``vfp demos video``).
+    """
 
     name = "expert"
 
     def __init__(
-        self, env_id: str, num_envs: int, seed: int = 0, env_kwargs: dict | None = None
+        self,
+        env_id: str,
+        num_envs: int,
+        seed: int = 0,
+        env_kwargs: dict | None = None,
+        mode: int | None = None,
+        seed_per_episode: bool = False,
     ) -> None:
         import demos
 
         self.experts = [demos.make_expert(env_id, env_kwargs) for _ in range(num_envs)]
+        self.mode = None if mode is None else self.experts[0].check_mode(mode)
+        self.seed, self.seed_per_episode, self.started = seed, seed_per_episode, 0
         self.rng = np.random.default_rng(seed)
         self.pending = np.ones(num_envs, dtype=bool)
 
@@ -134,8 +148,12 @@ class ExpertAgent:
         out = []
         for i, expert in enumerate(self.experts):
             if self.pending[i]:
-                expert.reset(obs[i], self.rng)
+                rng = self.rng
+                if self.seed_per_episode:
+                    rng = np.random.default_rng(self.seed + self.started)
+                expert.reset(obs[i], rng, self.mode)
                 self.pending[i] = False
+                self.started += 1
             out.append(expert.act(obs[i]))
         return np.stack(out)
 
@@ -215,11 +233,7 @@ def evaluate(
 
     torch.set_flush_denormal(True)  # denormals slow CPU inference many-fold; no effect on GPU
     env_id, env_kwargs = vfp_envs.resolve_env(env_id, env_kwargs)
-    if env_id not in gym.registry:
-        raise ValueError(
-            f"unknown env id {env_id!r}; registered vfp ids: {sorted(vfp_envs.ENV_IDS)} "
-            "(or any id in gymnasium.registry)"
-        )
+    vfp_envs.task_class(env_id)  # an unknown id fails here, listing the registered ones
     if isinstance(policy, list | tuple):
         results = [
             evaluate(
@@ -295,9 +309,8 @@ def _evaluate_one(
             agent = policies.ActionChunkController(policy, num_envs=num_envs, seed=seed)
             label, policy_obj = name or default_name, policy
         probe = gym.make(env_id, **env_kwargs)
-        num_modes = int(getattr(probe.unwrapped, "num_modes", 0) or 0)
-        # Kitchen's mode (the first task) is defined once a task is done, success or not.
-        modes_need_success = bool(getattr(probe.unwrapped, "modes_need_success", True))
+        task = vfp_envs.task_of(probe)
+        num_modes, modes_need_success = int(task.num_modes or 0), bool(task.modes_need_success)
         probe.close()
         torch.manual_seed(seed)
         rollouts = _rollouts(env, agent, n_episodes, seed, rollouts_per_context, progress, label)

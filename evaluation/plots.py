@@ -134,18 +134,18 @@ def plot_mode_histograms(
 
 def plot_dataset(dataset_id: str, path: str | Path, max_episodes: int | None = None) -> Path:
     """All demo trajectories of a 2-D task dataset over its map, coloured by demo mode."""
-    import vfp_envs  # noqa: F401
+    import vfp_envs
     from demos import load_minari
 
     data = load_minari(dataset_id)
     env = data.recover_environment()
-    unwrapped = env.unwrapped
-    if not hasattr(unwrapped, "map_geometry"):
+    task = vfp_envs.task_of(env)
+    geometry = task.map_geometry()
+    if geometry is None:
         raise ValueError(
             f"{dataset_id!r} was recorded on {env.spec.id if env.spec else env}, which has no 2-D "
             "map to draw (only tasks with map_geometry(), e.g. vfp/Avoiding-v0)"
         )
-    geometry = unwrapped.map_geometry()
     lo, hi = geometry["xy_slice"]
     trajs, modes, observations = [], [], []
     for i, ep in enumerate(data.iterate_episodes()):
@@ -155,7 +155,7 @@ def plot_dataset(dataset_id: str, path: str | Path, max_episodes: int | None = N
         trajs.append(observations[-1][:, lo:hi])
         info = ep.infos or {}
         modes.append(int(np.asarray(info.get("demo_mode", info.get("mode", [-1])))[-1]))
-    num_modes = unwrapped.num_modes
+    num_modes = task.num_modes
     env.close()
     present = len(set(m for m in modes if m >= 0))
     return plot_trajectory_panels(

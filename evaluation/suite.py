@@ -11,7 +11,7 @@ from typing import Any
 
 import numpy as np
 
-from evaluation.compare import POLICY_LABELS, compare
+from evaluation.compare import POLICY_LABELS, CompareConfig, compare
 from vfp_envs.metaworld import ENV_ID, TASK_GROUPS
 
 #: Display names of the groups, with the paper's task counts.
@@ -100,10 +100,14 @@ def _run_task(task, policies, out: Path, reuse: bool, progress: bool, kwargs) ->
         if same:
             print(f"reusing {path}")
             return record
-    compare(
-        env_id=ENV_ID, env_kwargs={"env_name": task}, policies=policies, out=out,
+    config = CompareConfig(
+        env_id=ENV_ID, env_kwargs={"env_name": task}, policies=tuple(policies), out=out,
         progress=progress, **kwargs,
     )  # fmt: skip
+    if progress:
+        print(compare(config).format())
+    else:
+        compare(config)
     record = json.loads(path.read_text())
     record["requested"] = _requested(kwargs)
     path.write_text(json.dumps(record, indent=2))

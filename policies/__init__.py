@@ -8,11 +8,12 @@
 
 from __future__ import annotations
 
-from policies.base import ConfigError, Normalizer, Policy, PolicyConfig, load_policy
+from policies.base import ConfigError, Normalizer, Policy, PolicyConfig, load_policy, policy_class
 from policies.controller import ActionChunkController
 from policies.dp import DiffusionPolicy, DPConfig
 from policies.fm import FlowMatchingPolicy, FMConfig
 from policies.fp import FlowPolicy, FPConfig
+from policies.protocols import PROTOCOLS, Protocol, dataset_env_id, get_protocol, train_policy
 from policies.registry import POLICY_NAMES, PRESETS, make_policy
 from policies.trainer import TrainConfig, train
 from policies.vfp import VariationalFlowPolicy, VFPConfig
@@ -20,6 +21,7 @@ from policies.vfp import VariationalFlowPolicy, VFPConfig
 __all__ = [
     "POLICY_NAMES",
     "PRESETS",
+    "PROTOCOLS",
     "ActionChunkController",
     "ConfigError",
     "DPConfig",
@@ -31,10 +33,15 @@ __all__ = [
     "Normalizer",
     "Policy",
     "PolicyConfig",
+    "Protocol",
     "TrainConfig",
     "VFPConfig",
     "VariationalFlowPolicy",
+    "dataset_env_id",
+    "get_protocol",
     "load_policy",
     "make_policy",
+    "policy_class",
     "train",
+    "train_policy",
 ]

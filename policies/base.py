@@ -3,14 +3,21 @@
 Every method (DP, FP, FM, VFP) subclasses :class:`Policy` and :class:`PolicyConfig`; all
 training-loss math works in normalised units ([-1, 1] per dimension) on the flattened observation
 history ``s = vec(obs[B, n_obs_steps, obs_dim])`` and the action chunk ``a [B, horizon, A]``.
-A checkpoint is a directory with ``config.json`` (``"type"`` plus every config field) and
-``model.safetensors`` (all weights and the normaliser buffers); loading never runs code.
+
+A policy is named by a built-in name (``"dp"``, ``"fp"``, ``"fm"``, ``"vfp"``) or, for a class of
+your own, by its import path ``"module:Class"`` (as ``gym.make("module:Id-v0")`` names an env);
+:func:`policy_class` resolves either. A checkpoint is a directory with ``config.json``
+(``"type"``: that name, ``"config_version"``, and every config field) and ``model.safetensors``
+(all weights and the normaliser buffers, no pickle). Loading runs no code from the checkpoint;
+a ``"module:Class"`` type is imported like any module, so it must be installed or on sys.path.
 """
 
 from __future__ import annotations
 
 import abc
 import dataclasses
+import importlib
+import inspect
 import json
 import os
 import typing
@@ -28,6 +35,7 @@ from policies.common.nets import build_backbone
 
 __all__ = [
     "CONFIG_NAME",
+    "POLICY_NAMES",
     "WEIGHTS_NAME",
     "ConfigError",
     "Normalizer",
@@ -35,18 +43,24 @@ __all__ = [
     "PolicyConfig",
     "SingleNetworkPolicy",
     "load_policy",
+    "policy_class",
     "policy_classes",
 ]
 
 CONFIG_NAME = "config.json"
 WEIGHTS_NAME = "model.safetensors"
 FORMAT_VERSION = 1
-_RESERVED_KEYS = ("type", "format_version")
+_RESERVED_KEYS = ("type", "format_version", "config_version")
 
 
 class ConfigError(ValueError, TypeError):
     """A config field name or value is invalid (both a ValueError and a TypeError, so callers
     that treat unknown keyword arguments either way catch it)."""
+
+
+def _alternatives(choices: tuple[Any, ...]) -> str:
+    quoted = [repr(c) for c in choices]
+    return quoted[0] if len(quoted) == 1 else f"{', '.join(quoted[:-1])} or {quoted[-1]}"
 
 
 @dataclasses.dataclass
@@ -57,9 +71,10 @@ class PolicyConfig:
     through ``config.json`` exactly.
     """
 
-    #: Values for fields that a checkpoint written before the field existed lacks: the
-    #: behaviour of that time, where the field's default has since changed it (loading only).
-    LEGACY_DEFAULTS: ClassVar[dict[str, Any]] = {}
+    #: Version of the fields, written to ``config.json`` as ``"config_version"``; a class that
+    #: renames or removes fields raises it and brings older checkpoints up to date in
+    #: :meth:`upgrade` (and :meth:`Policy.upgrade_state` for their weights).
+    VERSION: ClassVar[int] = 1
 
     obs_dim: int
     """Size of one flat observation vector."""
@@ -98,26 +113,40 @@ class PolicyConfig:
                 f"n_obs_steps - 1 + n_action_steps = {self.n_obs_steps - 1 + self.n_action_steps}"
                 f" exceeds horizon={self.horizon}: the executed actions must lie inside the chunk"
             )
-        if self.backbone not in ("mlp", "unet"):
-            raise ConfigError(f"backbone={self.backbone!r}; expected 'mlp' or 'unet'")
+        self._check_choice("backbone", ("mlp", "unet"))
         if self.backbone == "unet" and self.horizon % 2 ** (len(self.unet_down_dims) - 1):
             raise ConfigError(
                 f"horizon={self.horizon} must be divisible by 2**(len(unet_down_dims)-1) = "
                 f"{2 ** (len(self.unet_down_dims) - 1)} for the UNet backbone"
             )
 
+    def _check_choice(self, name: str, choices: tuple[Any, ...]) -> None:
+        """Raise a ConfigError naming the field's value and ``choices`` unless it is one."""
+        value = getattr(self, name)
+        if value not in choices:
+            raise ConfigError(f"{name}={value!r}; expected {_alternatives(choices)}")
+
     @classmethod
     def field_names(cls) -> list[str]:
         return [f.name for f in dataclasses.fields(cls)]
 
     @classmethod
-    def from_dict(cls, values: Mapping[str, Any]) -> PolicyConfig:
-        """Build a config from plain data, naming any unknown or missing field."""
+    def upgrade(cls, fields: dict[str, Any], version: int) -> dict[str, Any]:
+        """The fields of a checkpoint written at config ``version`` (< ``VERSION``) in today's
+        form; raise a ConfigError saying how to retrain where they cannot be carried over."""
+        return fields
+
+    @classmethod
+    def from_dict(cls, values: Mapping[str, Any], source: str | None = None) -> PolicyConfig:
+        """Build a config from plain data, naming any unknown or missing field (``source``:
+        where the values come from, for the message)."""
         valid = cls.field_names()
         unknown = sorted(set(values) - set(valid))
         if unknown:
+            where = f" for {source}" if source else ""
             raise ConfigError(
-                f"unknown {cls.__name__} field(s) {unknown}; valid fields: {', '.join(valid)}"
+                f"unknown {cls.__name__} field(s) {unknown}{where}; "
+                f"valid fields: {', '.join(valid)}"
             )
         required = [
             f.name
@@ -242,19 +271,83 @@ class Normalizer(nn.Module):
         return (action - self.action_offset) / self.action_scale
 
 
+#: The built-in policies' names, in the order the docs and tables list them.
+POLICY_NAMES = ("dp", "fp", "fm", "vfp")
 _REGISTRY: dict[str, type[Policy]] = {}
+_PACKAGE = __name__.partition(".")[0]
 
 
 def policy_classes() -> dict[str, type[Policy]]:
-    """Registered policy classes by name (``"dp"``, ``"fp"``, ``"fm"``, ``"vfp"``)."""
+    """The built-in policy classes by name (``"dp"``, ``"fp"``, ``"fm"``, ``"vfp"``)."""
     return dict(_REGISTRY)
+
+
+def policy_class(name: str | type[Policy]) -> type[Policy]:
+    """The policy class a name stands for: a built-in name (``"vfp"``) or ``"module:Class"``,
+    a :class:`Policy` subclass of your own that this imports (``"mypkg.policy:MyPolicy"``).
+
+    Raises:
+        ValueError: naming ``name``, the built-in names and the ``"module:Class"`` form.
+    """
+    if isinstance(name, type) and issubclass(name, Policy):
+        cls = name
+    elif not isinstance(name, str):
+        raise ValueError(f"a policy name must be a string, got {name!r}; {_valid_names()}")
+    elif name in _REGISTRY:
+        return _REGISTRY[name]
+    elif ":" not in name:
+        raise ValueError(f"unknown policy {name!r}; {_valid_names()}")
+    else:
+        cls = _import_policy(name)
+    if inspect.isabstract(cls):
+        missing = ", ".join(sorted(cls.__abstractmethods__))
+        raise ValueError(f"policy {name!r} is abstract: it must implement {missing}")
+    config_class = getattr(cls, "config_class", None)
+    if not (isinstance(config_class, type) and issubclass(config_class, PolicyConfig)):
+        raise ValueError(
+            f"policy {name!r} needs a config_class attribute: a policies.PolicyConfig subclass "
+            f"(a dataclass of its fields), got {config_class!r}"
+        )
+    return cls
+
+
+def _valid_names() -> str:
+    return (
+        f"valid names: {', '.join(POLICY_NAMES)}, or 'module:Class' for a policies.Policy subclass "
+        "of your own (e.g. 'mypkg.policy:MyPolicy')"
+    )
+
+
+def _import_policy(name: str) -> type[Policy]:
+    module_name, _, qualname = name.partition(":")
+    if not module_name or not qualname:
+        raise ValueError(f"policy {name!r} is not of the form 'module:Class'; {_valid_names()}")
+    try:
+        module = importlib.import_module(module_name)
+    except ModuleNotFoundError as exc:
+        if exc.name is None or not (module_name + ".").startswith(exc.name + "."):
+            raise  # the module exists; one of its own imports failed
+        raise ValueError(
+            f"policy {name!r}: no module named {module_name!r} (is its package installed, or "
+            f"its folder on sys.path?); {_valid_names()}"
+        ) from None
+    obj: Any = module
+    for part in qualname.split("."):
+        if not hasattr(obj, part):
+            raise ValueError(f"policy {name!r}: module {module_name!r} has no {qualname!r}")
+        obj = getattr(obj, part)
+    if not (isinstance(obj, type) and issubclass(obj, Policy)):
+        raise ValueError(f"policy {name!r} is {obj!r}, not a policies.Policy subclass")
+    return obj
 
 
 class Policy(nn.Module, abc.ABC):
     """A chunked visuomotor-style policy over flat observations (LeRobot-like surface).
 
-    Subclasses set ``name`` and ``config_class`` and implement :meth:`_loss` (training loss in
-    normalised units), :meth:`_sample` (a normalised ``[B, horizon, A]`` chunk) and :attr:`nfe`.
+    Subclasses set ``config_class`` and implement :meth:`_loss` (training loss in normalised
+    units), :meth:`_sample` (a normalised ``[B, horizon, A]`` chunk) and :attr:`nfe`. ``name`` is
+    what ``make_policy`` and ``config.json`` call the class: the built-ins set it; any other
+    class is named ``"module:Class"`` (set here, so that ``load_policy`` can import it).
 
     Public API::
 
@@ -268,8 +361,17 @@ class Policy(nn.Module, abc.ABC):
 
     def __init_subclass__(cls, **kwargs: Any) -> None:
         super().__init_subclass__(**kwargs)
-        if "name" in cls.__dict__:
-            _REGISTRY[cls.name] = cls
+        own_name = cls.__dict__.get("name")
+        if cls.__module__.partition(".")[0] == _PACKAGE and own_name is not None:
+            _REGISTRY[own_name] = cls
+        elif own_name is None or ":" not in own_name:
+            if own_name is not None:
+                raise TypeError(
+                    f"{cls.__qualname__}.name = {own_name!r}: the built-in names are reserved; "
+                    f"a policy of your own is named by its import path "
+                    f"{cls.__module__}:{cls.__qualname__} (set automatically: drop the name)"
+                )
+            cls.name = f"{cls.__module__}:{cls.__qualname__}"
 
     def __init__(self, config: PolicyConfig, stats: Mapping[str, Any] | None = None) -> None:
         super().__init__()
@@ -386,7 +488,12 @@ class Policy(nn.Module, abc.ABC):
 
     def write_pretrained(self, directory: Path) -> None:
         """Write ``config.json`` and ``model.safetensors`` into an existing directory."""
-        config = {"type": self.name, "format_version": FORMAT_VERSION, **self.config.to_dict()}
+        config = {
+            "type": self.name,
+            "format_version": FORMAT_VERSION,
+            "config_version": self.config.VERSION,
+            **self.config.to_dict(),
+        }
         (directory / CONFIG_NAME).write_text(json.dumps(config, indent=2) + "\n")
         save_file(cpu_state_dict(self), directory / WEIGHTS_NAME, metadata={"type": self.name})
 
@@ -395,23 +502,33 @@ class Policy(nn.Module, abc.ABC):
         return atomic_write_dir(path, self.write_pretrained)
 
     @classmethod
+    def upgrade_state(cls, state: dict[str, Tensor], version: int) -> dict[str, Tensor]:
+        """The weights of a checkpoint written at config ``version`` (< ``VERSION``) under
+        today's state-dict keys (see :meth:`PolicyConfig.upgrade`)."""
+        return state
+
+    @classmethod
     def from_pretrained(cls, path: str | os.PathLike) -> Policy:
         """Load a checkpoint directory; on ``Policy`` itself, whatever kind it holds."""
         path = Path(path)
-        kind, fields = _read_config(path)
-        policy_cls = _REGISTRY[kind]
+        policy_cls, fields, version = _read_config(path)
+        kind = policy_cls.name
         if cls is not Policy and not issubclass(policy_cls, cls):
             raise ValueError(
                 f"{path / CONFIG_NAME} holds a {kind!r} policy, not {cls.__name__}; "
                 "use policies.load_policy(path) to load any kind"
             )
+        config_class = policy_cls.config_class
         try:
-            config_class = policy_cls.config_class
-            config = config_class.from_dict({**config_class.LEGACY_DEFAULTS, **fields})
+            if version < config_class.VERSION:
+                fields = config_class.upgrade(dict(fields), version)
+            config = config_class.from_dict(fields)
         except ConfigError as exc:
             raise ConfigError(f"{path / CONFIG_NAME}: {exc}") from exc
         policy = policy_cls(config)
         state = read_safetensors(path / WEIGHTS_NAME, f"{kind} checkpoint weights")
+        if version < config_class.VERSION:
+            state = policy_cls.upgrade_state(dict(state), version)
         _check_state(policy.state_dict(), state, path)
         policy.load_state_dict(state)
         return policy.eval()
@@ -435,7 +552,8 @@ def load_policy(path: str | os.PathLike) -> Policy:
     return Policy.from_pretrained(path)
 
 
-def _read_config(path: Path) -> tuple[str, dict[str, Any]]:
+def _read_config(path: Path) -> tuple[type[Policy], dict[str, Any], int]:
+    """The checkpoint's policy class, its config fields and their config version."""
     if not path.is_dir():
         hint = ""
         backups = sorted(path.parent.glob(f".{path.name}.old-*")) if path.parent.is_dir() else []
@@ -455,14 +573,27 @@ def _read_config(path: Path) -> tuple[str, dict[str, Any]]:
     if not isinstance(data, dict):
         raise ValueError(f"{config_path} must hold a JSON object, got {type(data).__name__}")
     kind = data.get("type")
-    if kind not in _REGISTRY:
-        raise ValueError(f"{config_path} has type={kind!r}; expected one of {sorted(_REGISTRY)}")
+    try:
+        policy_cls = policy_class(kind)
+    except ValueError as exc:
+        raise ValueError(f"{config_path} has type={kind!r}: {exc}") from exc
     version = data.get("format_version", FORMAT_VERSION)
     if version != FORMAT_VERSION:
         raise ValueError(
             f"{config_path} has format_version={version!r}; this code reads {FORMAT_VERSION}"
         )
-    return kind, {k: v for k, v in data.items() if k not in _RESERVED_KEYS}
+    # Checkpoints written before config versions existed are version 1.
+    config_version = data.get("config_version", 1)
+    newest = policy_cls.config_class.VERSION
+    if type(config_version) is not int or not 1 <= config_version <= newest:
+        valid = ", ".join(str(v) for v in range(1, newest + 1))
+        raise ConfigError(
+            f"{config_path} has config_version={config_version!r}; this code reads "
+            f"{policy_cls.config_class.__name__} version(s) {valid} (a newer checkpoint needs "
+            "the newer code that wrote it)"
+        )
+    fields = {k: v for k, v in data.items() if k not in _RESERVED_KEYS}
+    return policy_cls, fields, config_version
 
 
 def _check_state(expected: Mapping[str, Tensor], found: Mapping[str, Tensor], path: Path) -> None:

@@ -1,24 +1,28 @@
-"""Policy factory and presets: ``make_policy(name, obs_dim, action_dim, stats, preset, **kw)``."""
+"""Policy factory and presets: ``make_policy(name, obs_dim, action_dim, stats, preset, **kw)``.
+
+``name`` is a built-in (``"dp"``, ``"fp"``, ``"fm"``, ``"vfp"``) or ``"module:Class"``, a
+:class:`policies.Policy` subclass of your own (see :func:`policies.policy_class`).
+"""
 
 from __future__ import annotations
 
 from collections.abc import Mapping
 from typing import Any
 
-from policies.base import ConfigError, Policy, policy_classes
+from policies.base import POLICY_NAMES, Policy, policy_class, policy_classes
 from policies.dp import DiffusionPolicy
 from policies.fm import FlowMatchingPolicy
 from policies.fp import FlowPolicy
 from policies.vfp import VariationalFlowPolicy
 
-__all__ = ["POLICY_NAMES", "PRESETS", "make_policy"]
+__all__ = ["POLICY_NAMES", "PRESETS", "make_policy", "policy_class"]
 
-POLICY_NAMES = ("dp", "fp", "fm", "vfp")
 assert set(POLICY_NAMES) == set(policy_classes()), "every method must register itself"
 _ = (DiffusionPolicy, FlowMatchingPolicy, FlowPolicy, VariationalFlowPolicy)  # registered on import
 
-# Config overrides per preset and policy. A preset sizes both backbones, so switching
-# ``backbone`` keeps the preset's scale; VFP's sizes are per expert.
+# Config overrides per preset and built-in policy (a class of your own gets its config class's
+# defaults). A preset sizes both backbones, so switching ``backbone`` keeps the preset's scale;
+# VFP's sizes are per expert.
 _D3IL_SINGLE = {"backbone": "mlp", "mlp_width": 256, "mlp_depth": 4, "unet_down_dims": (24, 48, 96)}
 _PAPER_SINGLE = {
     "backbone": "unet",
@@ -28,8 +32,8 @@ _PAPER_SINGLE = {
     "mlp_depth": 6,
 }
 PRESETS: dict[str, dict[str, dict[str, Any]]] = {
-    # ~0.6 M parameters; the residual MLP reached DP 0.84 on Avoiding in 3.5 CPU-minutes where
-    # the 0.6 M UNet did not (DESIGN). VFP: 4 experts of 3 x 128 blocks ~ one 4 x 256 network.
+    # ~0.6 M parameters, the residual MLP (it trains far faster on a CPU than a UNet of that
+    # size). VFP: 4 experts of 3 x 128 blocks ~ one 4 x 256 network.
     "d3il": {
         "dp": dict(_D3IL_SINGLE),
         "fp": dict(_D3IL_SINGLE),
@@ -59,7 +63,7 @@ PRESETS: dict[str, dict[str, dict[str, Any]]] = {
 
 
 def make_policy(
-    name: str,
+    name: str | type[Policy],
     obs_dim: int,
     action_dim: int,
     stats: Mapping[str, Any] | None = None,
@@ -69,28 +73,21 @@ def make_policy(
     """Build a policy by name with a preset's sizes and any config field overridden.
 
     Args:
-        name: ``"dp"``, ``"fp"``, ``"fm"`` or ``"vfp"``.
+        name: ``"dp"``, ``"fp"``, ``"fm"``, ``"vfp"``, or ``"module:Class"`` naming a
+            :class:`policies.Policy` subclass of your own (or that class itself).
         obs_dim, action_dim: flat observation / action sizes.
         stats: dataset min/max (``SequenceDataset.stats``) for normalisation; None leaves the
             normaliser unfitted (the trainer fits it from its dataset).
         preset: ``"d3il"`` (~0.6 M parameters, CPU-friendly) or ``"paper"`` (DP-scale UNet), or
-            None for the config class defaults.
+            None for the config class defaults; it sizes the built-ins only.
         **overrides: any field of the policy's config class (e.g. ``horizon=8, num_experts=2``).
     """
-    classes = policy_classes()
-    if name not in classes:
-        raise ValueError(f"unknown policy {name!r}; valid names: {', '.join(POLICY_NAMES)}")
+    cls = policy_class(name)
     if preset is not None and preset not in PRESETS:
         raise ValueError(f"unknown preset {preset!r}; valid presets: {', '.join(PRESETS)}")
-    cls = classes[name]
-    valid = cls.config_class.field_names()
-    unknown = sorted(set(overrides) - set(valid))
-    if unknown:
-        raise ConfigError(
-            f"unknown {cls.config_class.__name__} field(s) {unknown} for policy {name!r}; "
-            f"valid fields: {', '.join(valid)}"
-        )
-    fields = dict(PRESETS[preset][name]) if preset is not None else {}
+    fields = dict(PRESETS[preset].get(cls.name, {})) if preset is not None else {}
     fields.update(overrides)
-    config = cls.config_class.from_dict({"obs_dim": obs_dim, "action_dim": action_dim, **fields})
+    config = cls.config_class.from_dict(
+        {"obs_dim": obs_dim, "action_dim": action_dim, **fields}, source=f"policy {cls.name!r}"
+    )
     return cls(config, stats)

@@ -47,14 +47,16 @@ class TrainDataset(Protocol):
 
 @dataclasses.dataclass
 class TrainConfig:
-    """Trainer settings (defaults follow the Diffusion Policy reference)."""
+    """Trainer settings: AdamW, warm-up + cosine schedule and EMA as in the Diffusion Policy
+    reference, with a peak learning rate for this suite's ~0.6 M-parameter networks."""
 
     steps: int = 10_000
     """Optimiser steps in total (a resumed run continues up to this many)."""
     batch_size: int = 256
     """Windows per step, sampled uniformly with replacement."""
-    lr: float = 1e-4
-    """Peak AdamW learning rate."""
+    lr: float = 2e-3
+    """Peak AdamW learning rate (the DP reference's 1e-4 suits its 256-channel UNet; the
+    ``d3il`` preset's networks learn far faster at 2e-3, see docs/experiment-record.md)."""
     betas: tuple[float, float] = (0.95, 0.999)
     """AdamW betas."""
     weight_decay: float = 1e-6

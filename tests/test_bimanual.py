@@ -229,3 +229,26 @@ def test_action_noise_moves_only_the_hands_and_rejects_bad_values():
     for bad in (-0.001, 0.01, float("nan"), True):
         with pytest.raises(ValueError, match="action_noise"):
             gym.make("vfp/TubesPlacement-v0", action_noise=bad)
+
+
+def test_rig_is_one_gripper_attached_twice_and_driven_by_name(env):
+    """Both grippers have the same named parts (prefixed ``left_`` / ``right_``) and geometry,
+    and a step drives the actuators of the gripper it addresses, by name."""
+    u = env.unwrapped
+    env.reset(seed=0)
+    for part in ("pad_a", "pad_b", "palm"):
+        left, right = u.model.geom(f"left_{part}"), u.model.geom(f"right_{part}")
+        np.testing.assert_array_equal(left.size, right.size)
+        np.testing.assert_array_equal(left.friction, right.friction)
+    names = ("left_x", "right_x", "left_finger_a", "right_finger_a")
+    before = {name: float(u.data.actuator(name).ctrl[0]) for name in names}
+    action = ZERO.copy()
+    action[0] = MAX_DELTA  # left gripper: +x
+    action[7] = 1.0  # right gripper: close
+    env.step(action)
+    ctrl = {name: float(u.data.actuator(name).ctrl[0]) for name in names}
+    assert ctrl["left_x"] == pytest.approx(before["left_x"] + MAX_DELTA)
+    assert ctrl["right_x"] == before["right_x"]
+    assert ctrl["left_finger_a"] == before["left_finger_a"] == OPEN_WIDTH
+    assert ctrl["right_finger_a"] == pytest.approx(OPEN_WIDTH - OPEN_WIDTH / 10)
+    assert u.data.actuator("right_finger_b").ctrl[0] == ctrl["right_finger_a"]

@@ -4,6 +4,7 @@ hand-placed states, experts' success rates and modes, bad arguments."""
 from __future__ import annotations
 
 import gymnasium as gym
+import mujoco
 import numpy as np
 import pytest
 
@@ -39,6 +40,22 @@ def test_boxes_move_only_by_contact():
     assert moved > 0.05  # pushed forward by the rod
     assert max_jump < 0.02  # no teleport: never faster than the rod can go (0.014 per step)
     np.testing.assert_allclose(xy[1], [0.7, -0.1], atol=1e-4)
+    env.close()
+
+
+@pytest.mark.parametrize("n", [2, 4, 6])
+def test_sorting_scene_has_one_named_free_box_per_box(n):
+    """Every box is its own body, free joint and geom, named as ``box_names`` lists it, and a
+    reset places it where ``box_poses`` says."""
+    env = gym.make("vfp/Sorting-v0", num_boxes=n).unwrapped
+    poses = [[0.3 + 0.08 * i, -0.1 + 0.02 * i, 0.1 * i] for i in range(n)]
+    env.reset(seed=0, options={"box_poses": poses})
+    assert env.box_names == tuple(f"{c}_{i}" for c in ("red", "blue") for i in range(n // 2))
+    for name, (x, y, _) in zip(env.box_names, poses, strict=True):
+        assert env.model.joint(name).type == mujoco.mjtJoint.mjJNT_FREE
+        assert env.model.geom(name).bodyid == env.model.body(name).id
+        np.testing.assert_allclose(env.data.joint(name).qpos[:2], (x, y))
+    np.testing.assert_allclose(env.box_poses(), poses, atol=1e-12)
     env.close()
 
 

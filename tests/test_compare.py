@@ -87,18 +87,16 @@ def test_protocol_dataset_has_the_protocols_size(tmp_path, monkeypatch):
     """A protocol never trains on a default dataset of another size (e.g. paper after
     quickstart): it gets its own, and reuses it when asked again."""
     import demos
-    from evaluation.compare import Protocol, ensure_dataset
+    from demos import ensure_dataset
 
     monkeypatch.setenv("MINARI_DATASETS_PATH", str(tmp_path))
-    small = Protocol("small", n_demos=3, train_steps=1, train_seeds=1, n_eval_episodes=1)
-    large = Protocol("large", n_demos=5, train_steps=1, train_seeds=1, n_eval_episodes=1)
-    first = ensure_dataset("vfp/Avoiding-v0", None, small)
-    second = ensure_dataset("vfp/Avoiding-v0", None, large)
+    first = ensure_dataset("vfp/Avoiding-v0", 3)
+    second = ensure_dataset("vfp/Avoiding-v0", 5)
     assert first != second
     assert demos.load_minari(first).total_episodes == 3
     assert demos.load_minari(second).total_episodes == 5
     stamp = demos.dataset_path(second).stat().st_mtime_ns
-    assert ensure_dataset("vfp/Avoiding-v0", None, large) == second
+    assert ensure_dataset("vfp/Avoiding-v0", 5) == second
     assert demos.dataset_path(second).stat().st_mtime_ns == stamp  # reused, not regenerated
 
 
@@ -123,10 +121,11 @@ def test_kitchen_compare_reports_tasks_per_episode(tmp_path, capsys):
 
 def test_task_defaults_apply_to_every_policy_and_yield_to_overrides(avoiding_dataset, tmp_path):
     import policies
-    from evaluation.compare import TASK_POLICY_DEFAULTS, dataset_env_id, train_policy
+    import vfp_envs
+    from policies import dataset_env_id, train_policy
 
     assert dataset_env_id(avoiding_dataset) == "vfp/Avoiding-v0"
-    assert TASK_POLICY_DEFAULTS["vfp/Avoiding-v0"] == {"n_action_steps": 4}
+    assert vfp_envs.task_spec("vfp/Avoiding-v0").policy_overrides() == {"n_action_steps": 4}
     tiny = {"mlp_width": 16, "mlp_depth": 1}
     for name in ("dp", "fp", "vfp"):  # the task's action horizon, for every method alike
         policy, dataset = train_policy(
@@ -139,3 +138,46 @@ def test_task_defaults_apply_to_every_policy_and_yield_to_overrides(avoiding_dat
         overrides={**tiny, "n_action_steps": 8}, progress=False, dataset=dataset,
     )  # fmt: skip
     assert policy.config.n_action_steps == 8 and dataset.n_action_steps == 8  # not reused
+
+
+@pytest.mark.slow
+def test_a_users_own_task_and_policy_run_like_the_built_in_ones(tmp_path, capsys):
+    """A task and a policy of a package outside vfp-suite, named 'module:...' on the command
+    line as gym.make names envs, record demos, train and evaluate like the built-in ones, and
+    the task's TaskSpec sets its dataset id and actions per plan."""
+    import policies
+
+    env = "tests.external.my_task:ext/Fork-v0"
+    assert main(["demos", "generate", env, "--episodes", "6", "--workers", "1"]) == 0
+    assert "ext/fork/scripted-v0" in capsys.readouterr().out
+    out = tmp_path / "fork"
+    user_policy = "tests.external.my_policy:BCPolicy"
+    rc = main([
+        "compare", "--env", env, "--policies", f"dp,{user_policy}", "--train-steps", "30",
+        "--episodes", "4", "--out", str(out), "--dataset", "ext/fork/scripted-v0",
+    ])  # fmt: skip
+    assert rc == 0
+    assert "| BCPolicy |" in capsys.readouterr().out
+    record = json.loads((out / "results.json").read_text())
+    assert list(record["policies"]) == ["dp", user_policy]
+    assert record["policies"][user_policy]["n_episodes"] == 4
+    trained = policies.load_policy(out / "checkpoints" / user_policy.replace(":", "-"))
+    assert type(trained).__name__ == "BCPolicy" and trained.config.n_action_steps == 2
+    assert (out / "trajectories.png").exists()  # drawn from the task's map_geometry()
+
+
+def test_unknown_names_get_one_clear_error(tmp_path):
+    """Unknown env ids, policy names and protocols are refused before any work, each listing
+    what is valid."""
+    import vfp_envs
+    from evaluation import CompareConfig, compare
+
+    with pytest.raises(ValueError, match=r"unknown env id 'vfp/Nope-v0'.*vfp/Avoiding-v0"):
+        compare(CompareConfig(env_id="vfp/Nope-v0", out=tmp_path))
+    with pytest.raises(ValueError, match=r"unknown protocol 'fast'.*quickstart"):
+        compare(CompareConfig(protocol="fast", out=tmp_path))
+    with pytest.raises(ValueError, match=r"'nope'.*dp"):
+        compare(CompareConfig(policies=("dp", "nope"), out=tmp_path))
+    with pytest.raises(ValueError, match="unknown env id"):
+        vfp_envs.task_spec("vfp/Nope-v0")
+    assert not any(tmp_path.iterdir())  # nothing was written

@@ -172,7 +172,8 @@ def test_sequence_dataset_rejects_bad_shapes():
 
 
 def test_pushing_demos_are_recorded_with_dart_noise_by_default(minari_root):
-    """Pushing demos perturb the executed actions (DEMO_ENV_KWARGS) unless told otherwise."""
+    """Pushing demos perturb the executed actions (its TaskSpec.demo_env_kwargs) unless told
+    otherwise."""
     import json
 
     summary = demos.generate_dataset("vfp/Pushing-v0", 1, seed=0, progress=False, workers=1)

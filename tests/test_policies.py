@@ -3,15 +3,21 @@
 from __future__ import annotations
 
 import json
+import shutil
+from pathlib import Path
 
 import numpy as np
 import pytest
 import torch
+from safetensors.torch import save_file
 
 import policies
 from policies.common.nets import ConditionalUnet1D, FiLMResidualMLP
 
 NAMES = policies.POLICY_NAMES
+BC = "tests.external.my_policy:BCPolicy"
+#: A VFP checkpoint of config version 1: written by the code before ``e_step`` and prior modules.
+VFP_V1 = Path(__file__).parent / "data" / "vfp_config_v1"
 TINY = dict(n_obs_steps=2, horizon=8, n_action_steps=4, mlp_width=32, mlp_depth=1)
 TINY_VFP = dict(encoder_width=32, prior_width=32, ot_subsample=16, num_codes=4)
 
@@ -35,6 +41,14 @@ class ToyDataset:
 
     def get_batch(self, indices):
         return {"obs": self.obs[indices], "action": self.action[indices]}
+
+
+class StateToy(ToyDataset):
+    """Unimodal toy: the chunk is ``0.8 * s`` (what a regression can learn)."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.action = np.repeat(0.8 * self.obs[:, :1], self.action.shape[1], axis=1)
 
 
 class FailingAfter(ToyDataset):
@@ -102,17 +116,77 @@ def test_save_load_round_trip_gives_identical_actions(name, tmp_path):
 
 
 def test_checkpoint_from_before_a_field_keeps_its_old_behaviour(tmp_path):
-    """A VFP checkpoint written before ``prediction`` / ``noise_scale`` existed loads as the
-    velocity experts and unit noise it was trained and evaluated with, not as today's defaults."""
-    path = tiny("vfp").save_pretrained(tmp_path / "old")
+    """A VFP checkpoint written before ``prediction`` and the E step's fields existed loads as
+    the velocity experts and random-t E step it was trained with, not as today's defaults."""
+    path = shutil.copytree(VFP_V1, tmp_path / "old")
     fields = json.loads((path / "config.json").read_text())
     for name in ("prediction", "noise_scale", "assign_from_mean", "assign_at_zero", "assign_draws"):
         del fields[name]
     (path / "config.json").write_text(json.dumps(fields))
     cfg = policies.load_policy(path).config
-    assert (cfg.prediction, cfg.noise_scale, cfg.assign_from_mean) == ("velocity", 1.0, False)
-    assert cfg.assign_at_zero is False and cfg.assign_draws == 1
+    assert (cfg.prediction, cfg.e_step) == ("velocity", "random_t")
     assert tiny("vfp").config.prediction == "sample"  # new policies get today's defaults
+
+
+def test_version_1_vfp_checkpoint_loads_and_acts_as_before():
+    """A checkpoint of the code before config versions loads: renamed fields and weights, the
+    same actions as that code gave (recorded with the fixture)."""
+    assert "config_version" not in json.loads((VFP_V1 / "config.json").read_text())
+    policy = policies.load_policy(VFP_V1)
+    assert policy.config.e_step == "mean_at_zero" and policy.config.prediction == "sample"
+    expected = json.loads((VFP_V1 / "expected_actions.json").read_text())
+    obs = torch.tensor(expected["obs"]).reshape(-1, 1, 1)
+    actions, info = policy.predict_action_chunk(
+        obs, generator=torch.Generator().manual_seed(0), return_info=True
+    )
+    assert torch.equal(actions, torch.tensor(expected["actions"]))
+    assert info["expert"].tolist() == expected["expert"]
+
+
+@pytest.mark.parametrize(
+    "variant", [dict(prior="diffusion"), dict(use_moe=False)], ids=["diffusion", "no-moe"]
+)
+def test_version_1_weight_names_are_carried_over(variant, tmp_path):
+    """The prior's networks moved into ``policy.prior``: a version-1 checkpoint under the old
+    weight names (written here by hand) loads to the same policy."""
+    policy = policies.train(tiny("vfp", **variant), ToyDataset(), quick(3))
+    path = policy.save_pretrained(tmp_path / "new")
+    old = tmp_path / "old"
+    old.mkdir()
+    fields = json.loads((path / "config.json").read_text())
+    del fields["config_version"], fields["e_step"]
+    fields.update(assign_at_zero=True, assign_from_mean=True, assign_draws=1, noise_scale=1.0)
+    fields.update(condition_experts_on_z=False, gate_temperature=1.0, posterior_std=None)
+    (old / "config.json").write_text(json.dumps(fields))
+    renames = {"prior.net.": "prior_net.", "prior.embed.": "code_embed."}
+    renames["prior.gate."] = "code_gate." if variant.get("prior") != "diffusion" else "gate_net."
+    state = {}
+    for key, value in policy.state_dict().items():
+        for new, was in renames.items():
+            key = was + key[len(new) :] if key.startswith(new) else key
+        state[key] = value.contiguous()
+    assert not any(key.startswith("prior.") for key in state)
+    save_file(state, old / "model.safetensors")
+    loaded = policies.load_policy(old)
+    assert loaded.config == policy.config
+    obs = torch.linspace(-1, 1, 5).reshape(5, 1, 1).repeat(1, 2, 1)
+    a = policy.predict_action_chunk(obs, generator=torch.Generator().manual_seed(7))
+    b = loaded.predict_action_chunk(obs, generator=torch.Generator().manual_seed(7))
+    assert torch.equal(a, b)
+
+
+def test_version_1_checkpoint_whose_actions_used_a_removed_option_is_refused(tmp_path):
+    path = shutil.copytree(VFP_V1, tmp_path / "old")
+    fields = json.loads((path / "config.json").read_text())
+    (path / "config.json").write_text(json.dumps({**fields, "noise_scale": 0.7}))
+    with pytest.raises(policies.ConfigError, match="noise_scale=0.7 .*vfp train --policy vfp"):
+        policies.load_policy(path)
+
+
+def test_checkpoints_record_their_config_version(tmp_path):
+    for name, version in (("vfp", 2), ("fp", 1)):
+        path = tiny(name).save_pretrained(tmp_path / name)
+        assert json.loads((path / "config.json").read_text())["config_version"] == version
 
 
 @pytest.mark.parametrize("name", NAMES)
@@ -145,20 +219,17 @@ def test_same_seed_same_weights_on_cpu(name):
     "variant",
     [
         dict(assignment="gate"),
-        dict(assignment="gate", gate_straight_through=False),
         dict(prior="diffusion", prior_steps=2),
         dict(use_moe=False),
         dict(num_experts=1),
         dict(use_ot=False, num_experts=3),
-        dict(assign_at_zero=False),
+        dict(e_step="random_t"),
         dict(prediction="velocity"),
-        dict(assign_from_mean=False),
-        dict(assign_from_mean=False, assign_draws=3),
+        dict(e_step="draw_at_zero"),
         dict(prediction="velocity", assignment="gate"),
     ],
     ids=[
         "gate",
-        "soft-gate",
         "diffusion-prior",
         "no-moe",
         "k1",
@@ -166,7 +237,6 @@ def test_same_seed_same_weights_on_cpu(name):
         "assign-random-t",
         "velocity",
         "assign-from-noise-draw",
-        "assign-expected-over-draws",
         "velocity-gate",
     ],  # fmt: skip
 )
@@ -178,17 +248,6 @@ def test_vfp_variants_train_and_act(variant):
     assert torch.isfinite(actions).all() and policy.nfe == 1
     assert info["expert"].shape == (4,)
     assert int(info["expert"].max()) < max(1, policy.num_experts)
-
-
-def test_vfp_noise_scale_is_the_start_noise_std():
-    """``noise_scale`` scales a_0 at inference: 0 decodes every expert's chunk from a_0 = 0."""
-    policy = policies.train(tiny("vfp", noise_scale=0.0), ToyDataset(), quick(3))
-    obs, z = torch.zeros(4, 2, 1), torch.tensor([0, 1, 0, 1])
-    zero = policy.decode(obs, z, noise=torch.zeros(4, *policy.noise(1).shape[1:]))
-    drawn = policy.decode(obs, z, generator=torch.Generator().manual_seed(1))
-    torch.testing.assert_close(drawn, zero)
-    policy.config.noise_scale = 1.0
-    assert not torch.allclose(policy.decode(obs, z, generator=torch.Generator()), zero)
 
 
 def test_nfe_per_policy():
@@ -281,8 +340,14 @@ def test_unknown_names_and_fields_are_named():
         policies.make_policy("dp", obs_dim=4, action_dim=2, num_experts=3)
     with pytest.raises(policies.ConfigError, match="prediction='eps'; expected 'velocity'"):
         tiny("vfp", prediction="eps")
-    with pytest.raises(policies.ConfigError, match="noise_scale must be >= 0, got -1"):
-        tiny("vfp", noise_scale=-1)
+    with pytest.raises(
+        policies.ConfigError, match=r"unknown VFPConfig field\(s\) \['noise_scale'\]"
+    ):
+        tiny("vfp", noise_scale=-1)  # an option that was not adopted
+    with pytest.raises(
+        policies.ConfigError, match="e_step='mean'; expected 'mean_at_zero', 'draw_at_zero' or"
+    ):
+        tiny("vfp", e_step="mean")
     with pytest.raises(policies.ConfigError, match="prior='gauss'"):
         policies.make_policy("vfp", obs_dim=4, action_dim=2, prior="gauss")
     with pytest.raises(policies.ConfigError, match="exceeds horizon"):
@@ -318,6 +383,11 @@ def test_bad_checkpoints_give_clear_errors(tmp_path):
     # unknown type and corrupted files
     (bad / "config.json").write_text(json.dumps({**cfg, "type": "pickle"}))
     with pytest.raises(ValueError, match="type='pickle'"):
+        policies.load_policy(bad)
+    (bad / "config.json").write_text(json.dumps({**cfg, "config_version": 99}))
+    with pytest.raises(
+        policies.ConfigError, match=r"config_version=99; .*VFPConfig version\(s\) 1, 2"
+    ):
         policies.load_policy(bad)
     (bad / "config.json").write_text("{not json")
     with pytest.raises(ValueError, match="not valid JSON"):
@@ -408,3 +478,60 @@ def test_diagnostics_on_the_bimodal_toy():
     assert report["decode_noise_spread_posterior"]["mean"] >= 0
     assert report["latent"]["kind"] == "categorical"
     assert sum(report["gate"]["argmax_hist_posterior"]) == pytest.approx(1.0, abs=1e-3)
+
+
+# ---- a policy of your own -------------------------------------------------------------------
+
+
+def test_own_policy_by_import_path_trains_saves_and_loads(tmp_path):
+    """A Policy subclass from the user's own package, named "module:Class", goes through the
+    same factory, trainer, checkpoints and controller as the built-ins."""
+    from tests.external.my_policy import BCConfig, BCPolicy
+
+    assert policies.policy_class(BC) is BCPolicy and BCPolicy.name == BC
+    torch.manual_seed(0)
+    policy = policies.make_policy(
+        BC, obs_dim=1, action_dim=1, stats=ToyDataset().stats, preset="d3il",
+        n_obs_steps=2, horizon=8, n_action_steps=4, hidden=32,
+    )  # fmt: skip
+    # the preset sizes only the built-ins: the rest are BCConfig's defaults and the overrides
+    assert isinstance(policy, BCPolicy) and isinstance(policy.config, BCConfig)
+    assert (policy.config.hidden, policy.config.layers) == (32, 2)
+    ds = StateToy()
+    batch = {k: torch.from_numpy(v) for k, v in ds.get_batch(np.arange(256)).items()}
+    before = policy.compute_loss(batch)[1]["loss"]
+    trained = policies.train(policy, ds, quick(200, seed=1), out=tmp_path / "bc")
+    after = trained.compute_loss(batch)[1]["loss"]
+    assert after < 0.5 * before, (before, after)
+    assert json.loads((tmp_path / "bc" / "config.json").read_text())["type"] == BC
+    loaded = policies.load_policy(tmp_path / "bc")
+    assert type(loaded) is BCPolicy and loaded.config == trained.config
+    obs = torch.linspace(-1, 1, 5).reshape(5, 1, 1).repeat(1, 2, 1)
+    assert torch.equal(loaded.predict_action_chunk(obs), trained.predict_action_chunk(obs))
+    ctrl = policies.ActionChunkController(loaded, num_envs=2, seed=0)
+    assert ctrl.act(np.zeros((2, 1), np.float32)).shape == (2, 1)
+
+
+def test_own_policy_names_that_do_not_resolve_are_named(tmp_path):
+    valid = r"valid names: dp, fp, fm, vfp, or 'module:Class'"
+    with pytest.raises(ValueError, match=rf"unknown policy 'bc'; {valid}"):
+        policies.policy_class("bc")
+    with pytest.raises(ValueError, match=rf"no module named 'mypkg.nope'.*{valid}"):
+        policies.make_policy("mypkg.nope:MyPolicy", obs_dim=1, action_dim=1)
+    with pytest.raises(ValueError, match="module 'tests.external.my_policy' has no 'Nope'"):
+        policies.make_policy("tests.external.my_policy:Nope", obs_dim=1, action_dim=1)
+    with pytest.raises(ValueError, match="BCConfig'>, not a policies.Policy subclass"):
+        policies.make_policy("tests.external.my_policy:BCConfig", obs_dim=1, action_dim=1)
+    with pytest.raises(policies.ConfigError, match=r"\['width'\] for policy 'tests.*valid fields"):
+        policies.make_policy(BC, obs_dim=1, action_dim=1, width=8)
+    # a checkpoint whose type no longer imports names it
+    path = policies.make_policy(BC, obs_dim=1, action_dim=1).save_pretrained(tmp_path / "bc")
+    cfg = json.loads((path / "config.json").read_text())
+    (path / "config.json").write_text(json.dumps({**cfg, "type": "tests.external.gone:BCPolicy"}))
+    with pytest.raises(ValueError, match="type='tests.external.gone:BCPolicy'.*no module named"):
+        policies.load_policy(path)
+    # a class of your own cannot take a built-in-style name
+    with pytest.raises(TypeError, match="'bc': the built-in names are reserved"):
+
+        class Named(policies.Policy):
+            name = "bc"

@@ -9,6 +9,7 @@ import numpy as np
 from gymnasium import spaces
 
 from vfp_envs.rod import MAX_DELTA, ROD_RADIUS, START_XY, RodTaskEnv
+from vfp_envs.task import TaskSpec
 
 #: Obstacles as (x, y, radius), row by row (D3IL geometry).
 OBSTACLES = (
@@ -113,6 +114,9 @@ class AvoidingEnv(RodTaskEnv):
 
     num_modes = NUM_MODES
     mode_names = MODE_NAMES
+    task_spec = TaskSpec(
+        expert="demos.experts.avoiding:AvoidingExpert", dataset_name="avoiding", n_action_steps=4
+    )
     workspace = WORKSPACE
 
     def __init__(

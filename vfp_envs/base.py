@@ -18,6 +18,8 @@ import gymnasium as gym
 import mujoco
 import numpy as np
 
+from vfp_envs.task import MultiModalTask
+
 
 def load_model(asset_name: str) -> mujoco.MjModel:
     """Load an MJCF model shipped in ``vfp_envs/assets``."""
@@ -26,17 +28,65 @@ def load_model(asset_name: str) -> mujoco.MjModel:
         return mujoco.MjModel.from_xml_path(str(file))
 
 
-#: MJCF pieces shared by the scenes built in code (boxes, bimanual): offscreen render buffer
-#: size and the checker-textured table material.
-SCENE_VISUAL_XML = """  <visual>
-    <global offwidth="640" offheight="640"/>
-    <quality shadowsize="0"/>
-  </visual>"""
-TABLE_ASSET_XML = """  <asset>
-    <texture name="grid" type="2d" builtin="checker" rgb1="0.93 0.93 0.93" rgb2="0.86 0.86 0.86"
-             width="256" height="256"/>
-    <material name="table" texture="grid" texrepeat="8 8"/>
-  </asset>"""
+def table_scene(model_name: str, timestep: float) -> mujoco.MjSpec:
+    """A new scene of the tasks composed in code (boxes, bimanual): radian angles, automatic
+    limits, the ``implicitfast`` integrator at ``timestep`` seconds, a 640 x 640 offscreen
+    buffer without shadows, and the checker-textured ``table`` material (no table geom: its size
+    and friction are the task's)."""
+    spec = mujoco.MjSpec()
+    spec.modelname = model_name
+    spec.compiler.degree = False
+    spec.compiler.autolimits = True
+    spec.option.timestep = timestep
+    spec.option.integrator = mujoco.mjtIntegrator.mjINT_IMPLICITFAST
+    spec.visual.global_.offwidth = spec.visual.global_.offheight = 640
+    spec.visual.quality.shadowsize = 0
+    spec.add_texture(
+        name="grid",
+        type=mujoco.mjtTexture.mjTEXTURE_2D,
+        builtin=mujoco.mjtBuiltin.mjBUILTIN_CHECKER,
+        rgb1=[0.93, 0.93, 0.93],
+        rgb2=[0.86, 0.86, 0.86],
+        width=256,
+        height=256,
+    )
+    table = spec.add_material(name="table", texrepeat=[8, 8])
+    table.textures[mujoco.mjtTextureRole.mjTEXROLE_RGB] = "grid"
+    return spec
+
+
+def add_top_light(spec: mujoco.MjSpec, height: float) -> None:
+    """A directional light straight down from ``height`` metres above (0.5, 0), no shadows."""
+    spec.worldbody.add_light(
+        pos=[0.5, 0.0, height], dir=[0, 0, -1], directional=True, castshadow=False
+    )
+
+
+def add_camera(
+    spec: mujoco.MjSpec, name: str, pos: tuple, xyaxes: tuple, fovy: float
+) -> mujoco.MjsCamera:
+    """A fixed world camera at ``pos`` oriented by its image ``xyaxes`` (MJCF's ``xyaxes``)."""
+    camera = spec.worldbody.add_camera(name=name, pos=list(pos), fovy=fovy)
+    camera.alt.type = mujoco.mjtOrientation.mjORIENTATION_XYAXES
+    camera.alt.xyaxes = list(xyaxes)
+    return camera
+
+
+def add_position_actuator(
+    spec: mujoco.MjSpec, joint: str, kp: float, name: str | None = None, **limits: Any
+) -> mujoco.MjsActuator:
+    """A position servo of stiffness ``kp`` on ``joint`` (MJCF's ``<position>``, no damping
+    term); ``limits`` are actuator attributes such as ``ctrlrange`` or ``forcerange``."""
+    actuator = spec.add_actuator(
+        name=joint if name is None else name,
+        target=joint,
+        trntype=mujoco.mjtTrn.mjTRN_JOINT,
+        biastype=mujoco.mjtBias.mjBIAS_AFFINE,
+        **limits,
+    )
+    actuator.gainprm[0] = kp
+    actuator.biasprm[1] = -kp
+    return actuator
 
 
 def check_render_mode(render_mode: str | None, supported: list[str]) -> None:
@@ -47,22 +97,29 @@ def check_render_mode(render_mode: str | None, supported: list[str]) -> None:
         )
 
 
-def validated_action(action: Any, space: gym.spaces.Box, owner: str) -> np.ndarray:
-    """``action`` as a float64 array of ``space``'s shape, or ``ValueError`` naming the
-    expected shape (wrong shape) or the values (NaN / inf) - before any simulator is touched.
-    ``owner`` names the env in the message."""
-    shape = np.shape(action)
+def validated_action(action: Any, space: gym.spaces.Box, owner: str) -> list[float]:
+    """``action`` as a flat list of floats, or ``ValueError`` naming the expected shape (wrong
+    shape) or the values (NaN / inf) - before any simulator is touched. ``owner`` names the env
+    in the message. A list rather than an array because the envs' ``step`` reads single
+    values, which is faster from a list than from numpy."""
+    shape = action.shape if type(action) is np.ndarray else np.shape(action)
     if shape != space.shape:
         raise ValueError(
             f"action has shape {shape}; expected {space.shape} ({owner} action space {space})"
         )
-    values = np.asarray(action, dtype=np.float64)
-    if not np.isfinite(values).all():
-        raise ValueError(f"action {values.tolist()} contains NaN or inf; the state was not changed")
+    values = np.asarray(action, dtype=np.float64).ravel().tolist()
+    if not all(map(math.isfinite, values)):
+        raise ValueError(f"action {values} contains NaN or inf; the state was not changed")
     return values
 
 
-class MujocoTaskEnv(gym.Env):
+#: Index of MuJoCo's bad-acceleration warning in ``MjData.warning``.
+_BADQACC = int(mujoco.mjtWarning.mjWARN_BADQACC)
+#: Attributes of :class:`MujocoTaskEnv` that are views into its ``MjData``.
+_VIEWS = ("_qpos", "_ctrl", "_warnings")
+
+
+class MujocoTaskEnv(MultiModalTask, gym.Env):
     """Base class of the suite's MuJoCo tasks: model, stepping, validation and rendering.
 
     Subclasses build the observation, success and mode logic; this class owns the simulator.
@@ -72,7 +129,7 @@ class MujocoTaskEnv(gym.Env):
 
     Args:
         asset: MJCF file name inside ``vfp_envs/assets``, or a compiled ``mujoco.MjModel``
-            (tasks whose scene depends on arguments build it from an MJCF string).
+            (tasks whose scene depends on arguments compose it with ``mujoco.MjSpec``).
         frame_skip: physics steps per env step.
         render_mode: ``None`` or ``"rgb_array"``.
         width, height: size of rendered frames in pixels.
@@ -97,8 +154,7 @@ class MujocoTaskEnv(gym.Env):
         check_render_mode(render_mode, self.metadata["render_modes"])
         self.model = asset if isinstance(asset, mujoco.MjModel) else load_model(asset)
         self.data = mujoco.MjData(self.model)
-        # Cached views: attribute access on MjData builds a new array each time.
-        self._qpos, self._ctrl = self.data.qpos, self.data.ctrl
+        self._cache_views()
         self.frame_skip = int(frame_skip)
         self.dt = self.model.opt.timestep * self.frame_skip
         self.metadata = {**self.metadata, "render_fps": int(round(1.0 / self.dt))}
@@ -108,18 +164,8 @@ class MujocoTaskEnv(gym.Env):
 
     # -- validation -------------------------------------------------------------------------
     def _validate_action(self, action: Any) -> list[float]:
-        """Return ``action`` as a list of floats, or raise ``ValueError`` (simulator untouched)."""
-        expected = self.action_space.shape
-        shape = action.shape if type(action) is np.ndarray else np.shape(action)
-        if shape != expected:
-            raise ValueError(
-                f"action has shape {shape}; expected {expected} ({type(self).__name__} action "
-                f"space {self.action_space})"
-            )
-        values = np.asarray(action, dtype=np.float64).ravel().tolist()
-        if not all(map(math.isfinite, values)):
-            raise ValueError(f"action {values} contains NaN or inf; the state was not changed")
-        return values
+        """:func:`validated_action` against this env's action space."""
+        return validated_action(action, self.action_space, type(self).__name__)
 
     # -- DART perturbations (for recording demonstrations) ----------------------------------
     #: Action entries the perturbation moves (the position deltas; not e.g. a grip command).
@@ -163,10 +209,9 @@ class MujocoTaskEnv(gym.Env):
     def _simulate_checked(self) -> None:
         """:meth:`_simulate`, then ``RuntimeError`` if MuJoCo flagged a bad acceleration
         (an unstable contact) during it: the state is then meaningless, reset the env."""
-        warning = self.data.warning[mujoco.mjtWarning.mjWARN_BADQACC]
-        before = int(warning.number)
+        before = int(self._warnings[_BADQACC])
         self._simulate()
-        if warning.number != before:
+        if self._warnings[_BADQACC] != before:
             raise RuntimeError(
                 f"{type(self).__name__}: MuJoCo became unstable (bad qacc) at time "
                 f"{self.data.time:.3f}s; reset the env"
@@ -183,6 +228,7 @@ class MujocoTaskEnv(gym.Env):
             return None
         if self._renderer is None:
             self._renderer = mujoco.Renderer(self.model, height=self.height, width=self.width)
+            self.close_at_exit()
         self._renderer.update_scene(self.data, camera=self.camera)
         return self._renderer.render()
 
@@ -195,9 +241,16 @@ class MujocoTaskEnv(gym.Env):
         # A live GL context cannot be pickled; async vector envs rebuild it lazily.
         state = self.__dict__.copy()
         state["_renderer"] = None
-        del state["_qpos"], state["_ctrl"]
+        for name in _VIEWS:
+            del state[name]
         return state
 
     def __setstate__(self, state: dict[str, Any]) -> None:
         self.__dict__.update(state)
+        self._cache_views()
+
+    def _cache_views(self) -> None:
+        # Attribute access on MjData builds a new array (or warning struct) each time; the step
+        # reads these, so keep views (rebuilt after unpickling: a view does not survive it).
         self._qpos, self._ctrl = self.data.qpos, self.data.ctrl
+        self._warnings = self.data.warning.number

@@ -3,26 +3,34 @@
 Two parallel-jaw grippers without arms hang above a table: each hand body sits on x/y/z slide
 joints with gravity compensation, its position tracks a *desired* position through position
 actuators, and two fingers on slides pinch along the world x axis. Objects are held by contact
-and friction only (no welds). The scene is an MJCF string because the objects depend on the
-task; the task modules add their bodies with :func:`build_scene`.
+and friction only (no welds). The scene is composed with ``mujoco.MjSpec``: :func:`build_scene`
+attaches one :func:`gripper_model` twice (as ``left_*`` and ``right_*``) and lets the task add its
+objects.
 
-Physics settings are the measured ones of ``shared/notes/bimanual-facts.md``: ``solref 0.005 1``
-and ``solimp 0.95 0.99 0.001`` everywhere, elliptic cones, ``impratio 10``, ``implicitfast``,
-margin 0; box pads 24 x 8 x 60 mm with friction 1.5 and condim 4; finger actuators kp 500 with
-+-6 N force range (the grip force) and a finger target ramped over 0.2 s; hand actuators
-kp 3000, +-60 N, joint damping 90; timestep 2 ms x 10 substeps (a 20 ms control step).
+Physics settings: ``solref 0.005 1`` and ``solimp 0.95 0.99 0.001`` everywhere, elliptic
+cones, ``impratio 10``, ``implicitfast``, margin 0; box pads 24 x 8 x 60 mm with friction 1.5
+and condim 4; finger actuators kp 500 with +-6 N force range (the grip force) and a finger
+target ramped over 0.2 s; hand actuators kp 3000, +-60 N, joint damping 90; timestep 2 ms x 10
+substeps (a 20 ms control step).
 """
 
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from typing import Any
 
 import mujoco
 import numpy as np
 from gymnasium import spaces
 
-from vfp_envs.base import SCENE_VISUAL_XML, TABLE_ASSET_XML, MujocoTaskEnv
+from vfp_envs.base import (
+    MujocoTaskEnv,
+    add_camera,
+    add_position_actuator,
+    add_top_light,
+    table_scene,
+)
 
 #: Physics timestep (s) and physics steps per env step.
 TIMESTEP, FRAME_SKIP = 0.002, 10
@@ -51,56 +59,67 @@ OBJECT_OBS = 7
 RELATIVE_OBS_PER_PAIR = 3
 RELATIVE_SCALE = 0.02
 
-_SCENE = """<mujoco model="{model}">
-  <compiler angle="radian" autolimits="true"/>
-  <option timestep="{timestep}" integrator="implicitfast" cone="elliptic" impratio="10"/>
-{visual}
-  <default>
-    <geom solref="0.005 1" solimp="0.95 0.99 0.001" margin="0" friction="0.3 0.005 0.0001"/>
-    <default class="pad">
-      <geom type="box" size="0.004 0.012 0.03" friction="1.5 0.02 0.001" condim="4"
-            mass="0.02" rgba="0.2 0.2 0.2 1"/>
-    </default>
-  </default>
-{table_asset}
-  <worldbody>
-    <light pos="0.5 0.0 2.0" dir="0 0 -1" directional="true" castshadow="false"/>
-    <camera name="top" pos="0.5 0 2.2" xyaxes="1 0 0 0 1 0" fovy="22"/>
-    <camera name="side" pos="1.25 0 0.45" xyaxes="0 1 0 -0.4 0 1" fovy="45"/>
-    <geom name="table" type="plane" pos="0.5 0 0" size="0.5 0.5 0.01" material="table"
-          friction="1 0.005 0.0001"/>
-{grippers}
-{objects}
-  </worldbody>
-  <contact>
-{excludes}
-  </contact>
-  <actuator>
-{actuators}
-  </actuator>
-</mujoco>
-"""
-_GRIPPER = """    <body name="{g}_hand" gravcomp="1">
-      <joint name="{g}_x" type="slide" axis="1 0 0" damping="90"/>
-      <joint name="{g}_y" type="slide" axis="0 1 0" damping="90"/>
-      <joint name="{g}_z" type="slide" axis="0 0 1" damping="90"/>
-      <geom name="{g}_palm" type="box" pos="0 0 0.04" size="0.09 0.015 0.01" mass="0.56"
-            rgba="{rgba}"/>
-      <body name="{g}_finger_a" gravcomp="1">
-        <joint name="{g}_finger_a" type="slide" axis="-1 0 0" range="0 {open}" damping="4"/>
-        <geom name="{g}_pad_a" class="pad" pos="-0.004 0 0"/>
-      </body>
-      <body name="{g}_finger_b" gravcomp="1">
-        <joint name="{g}_finger_b" type="slide" axis="1 0 0" range="0 {open}" damping="4"/>
-        <geom name="{g}_pad_b" class="pad" pos="0.004 0 0"/>
-      </body>
-    </body>"""
-_GRIPPER_ACTUATORS = """    <position name="{g}_x" joint="{g}_x" kp="3000" forcerange="-60 60"/>
-    <position name="{g}_y" joint="{g}_y" kp="3000" forcerange="-60 60"/>
-    <position name="{g}_z" joint="{g}_z" kp="3000" forcerange="-60 60"/>
-    <position name="{g}_finger_a" joint="{g}_finger_a" kp="500" forcerange="-6 6"/>
-    <position name="{g}_finger_b" joint="{g}_finger_b" kp="500" forcerange="-6 6"/>"""
-_GRIPPER_COLOURS = ("0.3 0.45 0.8 1", "0.85 0.55 0.2 1")
+#: Actuators of a gripper (named ``<gripper>_<actuator>``), in control order, and the entry of
+#: its desired ``[x, y, z, half-opening]`` each tracks (both fingers track the half-opening).
+GRIPPER_ACTUATORS = ("x", "y", "z", "finger_a", "finger_b")
+_ACTUATOR_TARGETS = np.array([0, 1, 2, 3, 3])
+#: Palm colours (RGBA) of the two grippers.
+GRIPPER_COLOURS = ((0.3, 0.45, 0.8, 1.0), (0.85, 0.55, 0.2, 1.0))
+#: Friction (sliding, torsional, rolling) of the objects and the table.
+OBJECT_FRICTION, TABLE_FRICTION = (0.3, 0.005, 0.0001), (1.0, 0.005, 0.0001)
+
+
+def set_contact_defaults(spec: mujoco.MjSpec) -> None:
+    """Make every geom created in ``spec`` from now on use the rig's contact settings: stiff
+    soft-contact ``solref`` / ``solimp``, no margin, ``OBJECT_FRICTION``."""
+    geom = spec.default.geom
+    geom.solref[:] = (0.005, 1.0)
+    geom.solimp[:3] = (0.95, 0.99, 0.001)
+    geom.margin = 0.0
+    geom.friction[:] = OBJECT_FRICTION
+
+
+def gripper_model() -> mujoco.MjSpec:
+    """One gripper without an arm: a gravity-compensated ``hand`` body on ``x``, ``y``, ``z``
+    slides (the pinch centre) with a ``palm``, and two fingers ``finger_a`` / ``finger_b``
+    whose pads (24 x 8 x 60 mm, friction 1.5) slide along -x / +x from the pinch centre up to
+    ``OPEN_WIDTH``; the fingers do not collide with each other. Position actuators named like
+    their joints: hand kp 3000 within +-60 N, fingers kp 500 within +-6 N (the grip force).
+    Attach it with a prefix (``left_``) to name its parts."""
+    spec = mujoco.MjSpec()
+    set_contact_defaults(spec)
+    pad = spec.add_default("pad", spec.default)
+    pad.geom.type = mujoco.mjtGeom.mjGEOM_BOX
+    pad.geom.size[:] = (0.004, 0.012, 0.03)
+    pad.geom.friction[:] = (1.5, 0.02, 0.001)
+    pad.geom.condim = 4
+    pad.geom.mass = 0.02
+    pad.geom.rgba[:] = (0.2, 0.2, 0.2, 1.0)
+    hand = spec.worldbody.add_body(name="hand", gravcomp=1)
+    for axis, direction in zip("xyz", np.eye(3), strict=True):
+        hand.add_joint(name=axis, type=mujoco.mjtJoint.mjJNT_SLIDE, axis=direction, damping=90)
+    hand.add_geom(
+        name="palm",
+        type=mujoco.mjtGeom.mjGEOM_BOX,
+        pos=[0, 0, 0.04],
+        size=[0.09, 0.015, 0.01],
+        mass=0.56,
+    )
+    for finger, sign in (("a", -1.0), ("b", 1.0)):
+        body = hand.add_body(name=f"finger_{finger}", gravcomp=1)
+        body.add_joint(
+            name=f"finger_{finger}",
+            type=mujoco.mjtJoint.mjJNT_SLIDE,
+            axis=[sign, 0, 0],
+            range=[0, OPEN_WIDTH],
+            damping=4,
+        )
+        body.add_geom(pad, name=f"pad_{finger}", pos=[sign * 0.004, 0, 0])
+    spec.add_exclude(bodyname1="finger_a", bodyname2="finger_b")
+    for joint in GRIPPER_ACTUATORS:
+        kp, force = (500, 6) if joint.startswith("finger") else (3000, 60)
+        add_position_actuator(spec, joint, kp=kp, forcerange=[-force, force])
+    return spec
 
 
 def quat_mul(a: tuple[float, ...], b: tuple[float, ...]) -> tuple[float, float, float, float]:
@@ -115,7 +134,8 @@ def quat_mul(a: tuple[float, ...], b: tuple[float, ...]) -> tuple[float, float, 
     )
 
 
-def tapered_wall_xml(
+def add_tapered_wall(
+    body: mujoco.MjsBody,
     name: str,
     r_bottom: float,
     r_top: float,
@@ -123,53 +143,60 @@ def tapered_wall_xml(
     thickness: float,
     segments: int,
     mass: float,
-    rgba: str,
-) -> str:
-    """MJCF geoms of a hollow, tapered ring wall (cups, buckets) standing on z = 0.
+    rgba: tuple[float, ...],
+) -> None:
+    """Add to ``body`` a hollow, tapered ring wall (cups, buckets) standing on z = 0: geoms
+    ``<name>_wall<k>``.
 
     ``segments`` boxes whose centre line runs from radius ``r_bottom`` at z = 0 to ``r_top``
     at the top, tilted outward; each is ~3 mm wider than its share of the top circumference so the
-    wall has no gaps. ``mass`` is the whole wall's."""
+    wall has no gaps. ``mass`` is the whole wall's. Positions, orientations, sizes and masses
+    are rounded to 6 decimals (micrometres), which is part of the geometry the tasks define."""
     taper = math.atan2(r_top - r_bottom, height)
     slant = math.hypot(r_top - r_bottom, height)
     r_mid = (r_bottom + r_top) / 2
-    half_width = math.pi * r_top / segments + 0.0016
+    half_width = round(math.pi * r_top / segments + 0.0016, 6)
     tilt = (math.cos(taper / 2), 0.0, math.sin(taper / 2), 0.0)  # about the local y axis
-    lines = []
     for k in range(segments):
         phi = 2 * math.pi * k / segments
         quat = quat_mul((math.cos(phi / 2), 0.0, 0.0, math.sin(phi / 2)), tilt)
-        lines.append(
-            f'      <geom name="{name}_wall{k}" type="box" '
-            f'pos="{r_mid * math.cos(phi):.6f} {r_mid * math.sin(phi):.6f} {height / 2:.6f}" '
-            f'quat="{" ".join(f"{q:.6f}" for q in quat)}" '
-            f'size="{thickness / 2} {half_width:.6f} {slant / 2:.6f}" '
-            f'mass="{mass / segments:.6f}" rgba="{rgba}"/>'
+        body.add_geom(
+            name=f"{name}_wall{k}",
+            type=mujoco.mjtGeom.mjGEOM_BOX,
+            pos=[round(v, 6) for v in (r_mid * math.cos(phi), r_mid * math.sin(phi), height / 2)],
+            quat=[round(q, 6) for q in quat],
+            size=[thickness / 2, half_width, round(slant / 2, 6)],
+            mass=round(mass / segments, 6),
+            rgba=list(rgba),
         )
-    return "\n".join(lines)
 
 
-def build_scene(model: str, objects: str) -> mujoco.MjModel:
-    """Compile the rig with the task's ``objects`` (MJCF bodies inside ``<worldbody>``)."""
-    grippers = "\n".join(
-        _GRIPPER.format(g=g, rgba=rgba, open=OPEN_WIDTH)
-        for g, rgba in zip(GRIPPER_NAMES, _GRIPPER_COLOURS, strict=True)
+def build_scene(model: str, add_objects: Callable[[mujoco.MjSpec], None]) -> mujoco.MjModel:
+    """Compose and compile the rig: the table, two cameras (``top``, ``side``), the
+    :func:`gripper_model` attached once per name of ``GRIPPER_NAMES`` (prefixed ``left_``,
+    ``right_``), then the task's objects, which ``add_objects(spec)`` adds to the world."""
+    spec = table_scene(model, TIMESTEP)
+    spec.option.cone = mujoco.mjtCone.mjCONE_ELLIPTIC
+    spec.option.impratio = 10
+    set_contact_defaults(spec)
+    add_top_light(spec, 2.0)
+    add_camera(spec, "top", (0.5, 0, 2.2), (1, 0, 0, 0, 1, 0), fovy=22)
+    add_camera(spec, "side", (1.25, 0, 0.45), (0, 1, 0, -0.4, 0, 1), fovy=45)
+    spec.worldbody.add_geom(
+        name="table",
+        type=mujoco.mjtGeom.mjGEOM_PLANE,
+        pos=[0.5, 0, 0],
+        size=[0.5, 0.5, 0.01],
+        material="table",
+        friction=list(TABLE_FRICTION),
     )
-    excludes = "\n".join(
-        f'    <exclude body1="{g}_finger_a" body2="{g}_finger_b"/>' for g in GRIPPER_NAMES
-    )
-    actuators = "\n".join(_GRIPPER_ACTUATORS.format(g=g) for g in GRIPPER_NAMES)
-    xml = _SCENE.format(
-        visual=SCENE_VISUAL_XML,
-        table_asset=TABLE_ASSET_XML,
-        model=model,
-        timestep=TIMESTEP,
-        grippers=grippers,
-        objects=objects,
-        excludes=excludes,
-        actuators=actuators,
-    )
-    return mujoco.MjModel.from_xml_string(xml)
+    gripper = gripper_model()
+    for name, rgba in zip(GRIPPER_NAMES, GRIPPER_COLOURS, strict=True):
+        # attach() takes the child's elements over, so every gripper gets its own copy.
+        spec.attach(gripper.copy(), prefix=f"{name}_", frame=spec.worldbody.add_frame())
+        spec.geom(f"{name}_palm").rgba = list(rgba)
+    add_objects(spec)
+    return spec.compile()
 
 
 class BimanualEnv(MujocoTaskEnv):
@@ -189,7 +216,7 @@ class BimanualEnv(MujocoTaskEnv):
     xyz) / 0.02)``, and ``tanh((first object xyz - second object xyz) / 0.02)`` (the same
     positions as differences, resolved finely within ~2 cm: a policy need not subtract two
     absolute coordinates to millimetres to see whether a hand is over its target).
-    Subclasses give the objects (:meth:`objects_xml`), the start distribution, success and
+    Subclasses give the objects (:meth:`add_objects`), the start distribution, success and
     modes.
 
     Args:
@@ -197,7 +224,7 @@ class BimanualEnv(MujocoTaskEnv):
         width, height: frame size in pixels.
         camera: ``"side"`` or ``"top"``.
         relative_obs: append the relative positions (see above); ``False`` gives the
-            absolute-only layout of the first release.
+            absolute positions only.
         action_noise, noise_hold: DART-style perturbations, for recording demonstrations
             only: every step's position deltas (not the grip commands) get a normal draw of
             std ``action_noise`` metres per axis (default 0: none, at most ``MAX_DELTA``)
@@ -228,27 +255,27 @@ class BimanualEnv(MujocoTaskEnv):
     ) -> None:
         self.relative_obs = bool(relative_obs)
         self._setup_noise(action_noise, noise_hold, MAX_DELTA)
-        model = build_scene(self.scene_name, self.objects_xml())
+        model = build_scene(self.scene_name, self.add_objects)
         super().__init__(model, FRAME_SKIP, render_mode, width, height, camera)
         m = self.model
-
-        def joint_adr(name: str, table: np.ndarray) -> int:
-            return int(table[mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_JOINT, name)])
-
-        # qpos addresses of each gripper's x, y, z, finger a, finger b joints
-        self._grip_qadr = np.array(
-            [
-                [joint_adr(f"{g}_{j}", m.jnt_qposadr) for j in ("x", "y", "z")]
-                + [joint_adr(f"{g}_finger_{f}", m.jnt_qposadr) for f in "ab"]
-                for g in GRIPPER_NAMES
-            ]
-        )
-        self._grip_vadr = np.array(
-            [[joint_adr(f"{g}_{j}", m.jnt_dofadr) for j in ("x", "y", "z")] for g in GRIPPER_NAMES]
-        )
-        self._obj_qadr = [joint_adr(name, m.jnt_qposadr) for name in self.object_names]
-        self._obj_vadr = [joint_adr(name, m.jnt_dofadr) for name in self.object_names]
         n_obj = len(self.object_names)
+
+        def qpos_of(joint: str) -> int:
+            return int(m.joint(joint).qposadr[0])
+
+        # Index arrays cached from the names: per gripper the qpos of its hand's x, y, z and of
+        # its two fingers, and its actuators (``GRIPPER_ACTUATORS`` order); per object the qpos
+        # of its free joint (position, quaternion) and its linear velocity in qvel.
+        self._hand_qpos = np.array([[qpos_of(f"{g}_{a}") for a in "xyz"] for g in GRIPPER_NAMES])
+        self._finger_qpos = np.array(
+            [[qpos_of(f"{g}_finger_{f}") for f in "ab"] for g in GRIPPER_NAMES]
+        )
+        self._gripper_ctrl = np.array(
+            [[m.actuator(f"{g}_{a}").id for a in GRIPPER_ACTUATORS] for g in GRIPPER_NAMES]
+        )
+        free = [m.joint(name) for name in self.object_names]
+        self._obj_qpos = np.array([j.qposadr[0] + np.arange(7) for j in free]).reshape(n_obj, 7)
+        self._obj_linvel = np.array([j.dofadr[0] + np.arange(3) for j in free]).reshape(n_obj, 3)
         n_rel = (2 * n_obj + (n_obj == 2)) * RELATIVE_OBS_PER_PAIR if self.relative_obs else 0
         n_obs = GRIPPER_OBS * len(GRIPPER_NAMES) + OBJECT_OBS * n_obj + n_rel
         one = [MAX_DELTA] * 3 + [1.0]
@@ -296,8 +323,9 @@ class BimanualEnv(MujocoTaskEnv):
         return self._get_obs(), 1.0 if success else 0.0, success, False, info
 
     @staticmethod
-    def objects_xml() -> str:
-        """MJCF bodies of the task's objects (free joints named like their bodies)."""
+    def add_objects(spec: mujoco.MjSpec) -> None:
+        """Add the task's objects to ``spec``'s world: one body per name of ``object_names``
+        with a free joint of the same name (and any fixed bodies)."""
         raise NotImplementedError
 
     def _random_poses(self) -> np.ndarray:
@@ -342,21 +370,18 @@ class BimanualEnv(MujocoTaskEnv):
         grippers = np.asarray(GRIPPER_HOMES) if grippers is None else grippers
         widths = np.full(2, OPEN_WIDTH) if widths is None else widths
         for g in range(2):
-            qpos[self._grip_qadr[g, :3]] = grippers[g]
-            qpos[self._grip_qadr[g, 3:]] = widths[g]
+            qpos[self._hand_qpos[g]] = grippers[g]
+            qpos[self._finger_qpos[g]] = widths[g]
             self._desired[g] = (*grippers[g], widths[g])
-        for adr, pose in zip(self._obj_qadr, object_poses, strict=True):
+        for index, pose in zip(self._obj_qpos, object_poses, strict=True):
             quat = np.asarray(pose[3:], dtype=np.float64)
-            qpos[adr : adr + 3] = pose[:3]
-            qpos[adr + 3 : adr + 7] = quat / np.linalg.norm(quat)
+            qpos[index[:3]] = pose[:3]
+            qpos[index[3:]] = quat / np.linalg.norm(quat)
         self._write_ctrl()
         mujoco.mj_forward(self.model, self.data)
 
     def _write_ctrl(self) -> None:
-        ctrl = self._ctrl
-        for g in range(2):
-            x, y, z, w = self._desired[g]
-            ctrl[5 * g : 5 * g + 5] = (x, y, z, w, w)
+        self._ctrl[self._gripper_ctrl] = self._desired[:, _ACTUATOR_TARGETS]
 
     @staticmethod
     def _option_array(
@@ -386,21 +411,19 @@ class BimanualEnv(MujocoTaskEnv):
 
     def object_poses(self) -> np.ndarray:
         """World pose of every object, ``[n, (x, y, z, qw, qx, qy, qz)]`` (a copy)."""
-        qpos = self._qpos
-        return np.array([qpos[adr : adr + 7] for adr in self._obj_qadr])
+        return self._qpos[self._obj_qpos]
 
     def object_speeds(self) -> np.ndarray:
         """Linear speed of every object, m/s."""
-        qvel = self.data.qvel
-        return np.array([math.hypot(*qvel[adr : adr + 3]) for adr in self._obj_vadr])
+        return np.array([math.hypot(*v) for v in self.data.qvel[self._obj_linvel].tolist()])
 
     def hand_positions(self) -> np.ndarray:
         """Actual pinch-centre position of each gripper, ``[2, xyz]`` (a copy)."""
-        return self._qpos[self._grip_qadr[:, :3]]
+        return self._qpos[self._hand_qpos]
 
     def finger_openings(self) -> np.ndarray:
         """Actual finger half-opening of each gripper (mean of its two fingers), metres."""
-        return self._qpos[self._grip_qadr[:, 3:]].mean(axis=1)
+        return self._qpos[self._finger_qpos].mean(axis=1)
 
     def _get_obs(self) -> np.ndarray:
         obs = self._obs

@@ -1,12 +1,12 @@
 """Box-pushing scenes shared by ``vfp/Pushing-v0`` and ``vfp/Sorting-v0``.
 
 The planar rod of Avoiding (:mod:`vfp_envs.rod`) pushes boxes of half-size 0.03 m on a table
-with real contact and friction. The scene is built from an MJCF string because the number and
-colours of the boxes depend on the task's arguments. Physics settings (measured, see
-``shared/notes/pushing-facts.md``): timestep 3.5 ms x 10 substeps (a 35 ms control step, as
-D3IL's 1 ms x 35; measured here 3.4x faster per env step than 1 ms x 35 with the same expert
-success), position actuators kp 500 with joint damping 20 on a 0.2 kg rod (critically damped),
-box-table friction 0.4, rod-box friction 0.1 (the rod's geom has contact priority).
+with real contact and friction. The scene is composed with ``mujoco.MjSpec`` because the number
+and colours of the boxes depend on the task's arguments: :func:`build_scene` attaches one
+:func:`box_model` per box to the table scene. Physics settings: timestep 3.5 ms x 10 substeps
+(a 35 ms control step, as D3IL's 1 ms x 35), position actuators kp 500 with joint damping 20 on
+a 0.2 kg rod (critically damped), box-table friction 0.4, rod-box friction 0.1 (the rod's geom
+has contact priority).
 """
 
 from __future__ import annotations
@@ -18,8 +18,8 @@ import mujoco
 import numpy as np
 from gymnasium import spaces
 
-from vfp_envs.base import SCENE_VISUAL_XML, TABLE_ASSET_XML
-from vfp_envs.rod import MAX_DELTA, ROD_RADIUS, START_XY, RodTaskEnv
+from vfp_envs.base import add_camera, add_position_actuator, add_top_light, table_scene
+from vfp_envs.rod import MAX_DELTA, ROD_JOINTS, ROD_RADIUS, START_XY, RodTaskEnv
 
 #: Half the edge length of every box, metres.
 BOX_HALF = 0.03
@@ -38,86 +38,118 @@ RELATIVE_CLIP = 0.1
 #: ... and repeated as ``tanh(offset / RELATIVE_FINE)``: about linear within +-1 cm, where the
 #: push steers (the expert's sideways correction is 1.8 mm of action per mm of box offset).
 RELATIVE_FINE = 0.02
+#: Sliding, torsional and rolling friction of the table and the boxes (the rod's is lower).
+FRICTION = (0.4, 0.005, 0.0001)
 #: RGBA of the box colours the tasks use.
 COLOURS = {
-    "red": "0.85 0.15 0.15 1",
-    "green": "0.15 0.65 0.2 1",
-    "blue": "0.15 0.3 0.85 1",
+    "red": (0.85, 0.15, 0.15, 1.0),
+    "green": (0.15, 0.65, 0.2, 1.0),
+    "blue": (0.15, 0.3, 0.85, 1.0),
 }
-
-_SCENE = """<mujoco model="{model}">
-  <compiler angle="radian" autolimits="true"/>
-  <option timestep="{timestep}" integrator="implicitfast"/>
-{visual}
-  <default>
-    <geom friction="0.4 0.005 0.0001"/>
-  </default>
-{table_asset}
-  <worldbody>
-    <light pos="0.5 0.0 3.0" dir="0 0 -1" directional="true" castshadow="false"/>
-    <camera name="top" pos="0.525 0.05 4.0" xyaxes="1 0 0 0 1 0" fovy="11"/>
-    <geom name="table" type="plane" pos="0.5 0.05 0" size="0.45 0.45 0.01" material="table"
-          contype="1" conaffinity="1"/>
-{markers}
-    <body name="desired" mocap="true" pos="{start_x} {start_y} 0.001">
-      <geom type="cylinder" size="0.006 0.001" rgba="1 0.6 0 0.8" contype="0" conaffinity="0"/>
-    </body>
-    <body name="rod" pos="0 0 0.045">
-      <joint name="rod_x" type="slide" axis="1 0 0" damping="20"/>
-      <joint name="rod_y" type="slide" axis="0 1 0" damping="20"/>
-      <geom name="rod" type="cylinder" size="{rod_radius} 0.03" mass="0.2" rgba="0.1 0.1 0.1 1"
-            contype="2" conaffinity="2" friction="0.1 0.005 0.0001" priority="1"/>
-    </body>
-{boxes}
-  </worldbody>
-  <actuator>
-    <position name="act_x" joint="rod_x" kp="500" ctrlrange="-2 2"/>
-    <position name="act_y" joint="rod_y" kp="500" ctrlrange="-2 2"/>
-  </actuator>
-</mujoco>
-"""
-_BOX = """    <body name="{name}" pos="0.5 0 {half}">
-      <freejoint name="{name}"/>
-      <geom name="{name}" type="box" size="{half} {half} {half}" mass="{mass}" rgba="{rgba}"
-            contype="3" conaffinity="3"/>
-    </body>"""
+#: Names of the position actuators driving the rod's x and y joints.
+ROD_ACTUATORS = ("act_x", "act_y")
 
 
-def marker_disc(name: str, xy: tuple[float, float], radius: float, rgba: str) -> str:
-    """MJCF of a flat, non-colliding disc drawn on the table (targets)."""
-    return (
-        f'    <geom name="{name}" type="cylinder" pos="{xy[0]} {xy[1]} 0.0005" '
-        f'size="{radius} 0.0005" rgba="{rgba}" contype="0" conaffinity="0"/>'
-    )
+def marker_disc(
+    name: str, xy: tuple[float, float], radius: float, rgba: tuple[float, ...]
+) -> dict[str, Any]:
+    """Geom attributes of a flat, non-colliding disc drawn on the table (targets)."""
+    return {
+        "name": name,
+        "type": mujoco.mjtGeom.mjGEOM_CYLINDER,
+        "pos": [xy[0], xy[1], 0.0005],
+        "size": [radius, 0.0005, 0.0],
+        "rgba": list(rgba),
+        "contype": 0,
+        "conaffinity": 0,
+    }
 
 
-def marker_rect(name: str, x: tuple[float, float], y: tuple[float, float], rgba: str) -> str:
-    """MJCF of a flat, non-colliding rectangle drawn on the table (zones)."""
+def marker_rect(
+    name: str, x: tuple[float, float], y: tuple[float, float], rgba: tuple[float, ...]
+) -> dict[str, Any]:
+    """Geom attributes of a flat, non-colliding rectangle drawn on the table (zones)."""
     cx, cy, hx, hy = (x[0] + x[1]) / 2, (y[0] + y[1]) / 2, (x[1] - x[0]) / 2, (y[1] - y[0]) / 2
-    return (
-        f'    <geom name="{name}" type="box" pos="{cx} {cy} 0.0005" size="{hx} {hy} 0.0005" '
-        f'rgba="{rgba}" contype="0" conaffinity="0"/>'
-    )
+    return {
+        "name": name,
+        "type": mujoco.mjtGeom.mjGEOM_BOX,
+        "pos": [cx, cy, 0.0005],
+        "size": [hx, hy, 0.0005],
+        "rgba": list(rgba),
+        "contype": 0,
+        "conaffinity": 0,
+    }
 
 
-def build_scene(model: str, box_colours: list[tuple[str, str]], markers: list[str]):
-    """Compile the scene: ``box_colours`` is a list of (body name, colour key)."""
-    boxes = "\n".join(
-        _BOX.format(name=name, half=BOX_HALF, mass=BOX_MASS, rgba=COLOURS[colour])
-        for name, colour in box_colours
+def box_model(name: str, rgba: tuple[float, ...]) -> mujoco.MjSpec:
+    """One free box: a body, a free joint and a box geom, all called ``name``, resting on the
+    table at (0.5, 0) (resets place it)."""
+    spec = mujoco.MjSpec()
+    body = spec.worldbody.add_body(name=name, pos=[0.5, 0.0, BOX_HALF])
+    body.add_freejoint(name=name)
+    body.add_geom(
+        name=name,
+        type=mujoco.mjtGeom.mjGEOM_BOX,
+        size=[BOX_HALF] * 3,
+        mass=BOX_MASS,
+        friction=list(FRICTION),
+        rgba=list(rgba),
+        contype=3,
+        conaffinity=3,
     )
-    xml = _SCENE.format(
-        visual=SCENE_VISUAL_XML,
-        table_asset=TABLE_ASSET_XML,
-        model=model,
-        timestep=TIMESTEP,
-        markers="\n".join(markers),
-        start_x=START_XY[0],
-        start_y=START_XY[1],
-        rod_radius=ROD_RADIUS,
-        boxes=boxes,
+    return spec
+
+
+def build_scene(
+    model: str, box_colours: list[tuple[str, str]], markers: list[dict[str, Any]]
+) -> mujoco.MjModel:
+    """Compose and compile the scene: the table with ``markers`` (geom attributes, see
+    :func:`marker_disc`) drawn on it, the rod and its desired-position marker, and one
+    :func:`box_model` per (body name, colour key) of ``box_colours``."""
+    spec = table_scene(model, TIMESTEP)
+    spec.default.geom.friction = list(FRICTION)
+    world = spec.worldbody
+    add_top_light(spec, 3.0)
+    add_camera(spec, "top", (0.525, 0.05, 4.0), (1, 0, 0, 0, 1, 0), fovy=11)
+    world.add_geom(
+        name="table",
+        type=mujoco.mjtGeom.mjGEOM_PLANE,
+        pos=[0.5, 0.05, 0.0],
+        size=[0.45, 0.45, 0.01],
+        material="table",
+        contype=1,
+        conaffinity=1,
     )
-    return mujoco.MjModel.from_xml_string(xml)
+    for marker in markers:
+        world.add_geom(**marker)
+    desired = world.add_body(name="desired", mocap=True, pos=[*START_XY, 0.001])
+    desired.add_geom(
+        type=mujoco.mjtGeom.mjGEOM_CYLINDER,
+        size=[0.006, 0.001, 0.0],
+        rgba=[1.0, 0.6, 0.0, 0.8],
+        contype=0,
+        conaffinity=0,
+    )
+    rod = world.add_body(name="rod", pos=[0.0, 0.0, 0.045])
+    for joint, axis in zip(ROD_JOINTS, ([1, 0, 0], [0, 1, 0]), strict=True):
+        rod.add_joint(name=joint, type=mujoco.mjtJoint.mjJNT_SLIDE, axis=axis, damping=20)
+    # The rod's contact priority makes its lower friction the rod-box friction.
+    rod.add_geom(
+        name="rod",
+        type=mujoco.mjtGeom.mjGEOM_CYLINDER,
+        size=[ROD_RADIUS, 0.03, 0.0],
+        mass=0.2,
+        rgba=[0.1, 0.1, 0.1, 1.0],
+        contype=2,
+        conaffinity=2,
+        friction=[0.1, 0.005, 0.0001],
+        priority=1,
+    )
+    for name, colour in box_colours:
+        spec.attach(box_model(name, COLOURS[colour]), frame=world.add_frame())
+    for joint, actuator in zip(ROD_JOINTS, ROD_ACTUATORS, strict=True):
+        add_position_actuator(spec, joint, kp=500, name=actuator, ctrlrange=[-2, 2])
+    return spec.compile()
 
 
 def yaw_from_quat(w: float, x: float, y: float, z: float) -> float:
@@ -154,7 +186,7 @@ class BoxTaskEnv(RodTaskEnv):
         self,
         model: str,
         box_colours: list[tuple[str, str]],
-        markers: list[str],
+        markers: list[dict[str, Any]],
         render_mode: str | None = None,
         width: int = 480,
         height: int = 480,
@@ -181,10 +213,14 @@ class BoxTaskEnv(RodTaskEnv):
             low, high = np.concatenate([low, -rel]), np.concatenate([high, rel])
         self.observation_space = spaces.Box(low, high, dtype=np.float32)
         self._desired: tuple[float, float] = START_XY
-        self._box_adr = [
-            int(self.model.jnt_qposadr[mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_JOINT, b)])
-            for b in self.box_names
-        ]
+        m = self.model
+        # Cached from the names: qpos indices of every box's free joint ([n, 7]: position
+        # x, y, z, then the quaternion), the rod's actuators and the desired-position marker.
+        self._box_qpos = np.array(
+            [m.joint(b).qposadr[0] + np.arange(7) for b in self.box_names], dtype=np.intp
+        ).reshape(n, 7)
+        self._act_x, self._act_y = (m.actuator(a).id for a in ROD_ACTUATORS)
+        self._desired_mocap = int(m.body("desired").mocapid[0])
         self._obs = np.zeros(4 + 4 * n, dtype=np.float32)
 
     # -- state ------------------------------------------------------------------------------
@@ -206,29 +242,28 @@ class BoxTaskEnv(RodTaskEnv):
     def _reset_to(self, poses: np.ndarray) -> None:
         """Rod at the start, boxes resting on the table at ``poses`` [n, (x, y, yaw)]."""
         self._reset_simulation()
-        qpos = self.data.qpos
-        qpos[:2] = START_XY
-        for adr, (x, y, yaw) in zip(
-            self._box_adr, np.asarray(poses, dtype=np.float64), strict=True
+        qpos, ctrl = self._qpos, self._ctrl
+        qpos[self._rod_x], qpos[self._rod_y] = START_XY
+        for index, (x, y, yaw) in zip(
+            self._box_qpos, np.asarray(poses, dtype=np.float64), strict=True
         ):
-            qpos[adr : adr + 7] = (x, y, BOX_HALF, math.cos(yaw / 2), 0.0, 0.0, math.sin(yaw / 2))
+            qpos[index] = (x, y, BOX_HALF, math.cos(yaw / 2), 0.0, 0.0, math.sin(yaw / 2))
         self._desired = START_XY
-        self.data.ctrl[:] = START_XY
+        ctrl[self._act_x], ctrl[self._act_y] = START_XY
         mujoco.mj_forward(self.model, self.data)
         self._reset_noise()
 
     def box_poses(self) -> np.ndarray:
         """Pose of every box, ``[n, (x, y, yaw)]`` (metres, radians; a copy)."""
-        qpos = self.data.qpos
-        out = np.empty((self.num_boxes, 3))
-        for i, adr in enumerate(self._box_adr):
-            out[i] = qpos[adr], qpos[adr + 1], yaw_from_quat(*qpos[adr + 3 : adr + 7])
-        return out
+        return np.array(
+            [(x, y, yaw_from_quat(*quat)) for x, y, _, *quat in self._qpos[self._box_qpos].tolist()]
+        )
 
     def _advance(self, action: Any) -> np.ndarray:
         """Move the desired position by ``action`` (plus the DART perturbation, if any), simulate
         one env step; the box poses after it."""
-        self._ctrl[:] = self._move_desired(self._perturb(action))
+        ctrl = self._ctrl
+        ctrl[self._act_x], ctrl[self._act_y] = self._move_desired(self._perturb(action))
         self._simulate_checked()
         return self.box_poses()
 
@@ -236,7 +271,7 @@ class BoxTaskEnv(RodTaskEnv):
         poses = self.box_poses() if poses is None else poses
         obs = self._obs
         obs[:2] = self._desired
-        obs[2:4] = self._qpos[:2]
+        obs[2], obs[3] = self._qpos[self._rod_x], self._qpos[self._rod_y]
         obs[4::4], obs[5::4] = poses[:, 0], poses[:, 1]
         obs[6::4], obs[7::4] = np.sin(poses[:, 2]), np.cos(poses[:, 2])
         if not self.relative_features:
@@ -249,7 +284,7 @@ class BoxTaskEnv(RodTaskEnv):
 
     def render(self) -> np.ndarray | None:
         """Top-down ``rgb_array`` frame: boxes, targets, rod (black), desired position (orange)."""
-        self.data.mocap_pos[0, :2] = self._desired
+        self.data.mocap_pos[self._desired_mocap, :2] = self._desired
         return super().render()
 
     @staticmethod

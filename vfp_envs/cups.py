@@ -5,9 +5,11 @@ from __future__ import annotations
 import math
 from typing import Any
 
+import mujoco
 import numpy as np
 
-from vfp_envs.bimanual import GRIPPER_NAMES, BimanualEnv, tapered_wall_xml
+from vfp_envs.bimanual import GRIPPER_NAMES, BimanualEnv, add_tapered_wall
+from vfp_envs.task import TaskSpec
 
 #: Cup geometry (metres): wall centre line from radius 0.03 at the base to 0.042 at the top
 #: (~8 deg taper), 85 mm tall, 4 mm walls of 16 boxes, a 3 mm bottom disc; 0.12 kg.
@@ -15,7 +17,7 @@ CUP_R_BOTTOM, CUP_R_TOP, CUP_HEIGHT, CUP_WALL = 0.03, 0.042, 0.085, 0.004
 CUP_SEGMENTS, CUP_MASS = 16, 0.12
 #: Names of the cups (and their colours), in observation order.
 CUP_NAMES = ("blue", "red")
-_CUP_COLOURS = ("0.2 0.35 0.85 1", "0.85 0.2 0.2 1")
+_CUP_COLOURS = ((0.2, 0.35, 0.85, 1.0), (0.85, 0.2, 0.2, 1.0))
 #: Start ranges ((x_min, x_max), (y_min, y_max)) of the blue and the red cup.
 CUP_STARTS = (((0.42, 0.58), (-0.14, -0.06)), ((0.42, 0.58), (0.06, 0.14)))
 #: A cup whose base is this high above the table is lifted (decides the mode), metres: above
@@ -41,39 +43,31 @@ MODE_NAMES = tuple(
     for g in range(2)
 )
 
-_CUP = """    <body name="{name}" pos="0.5 0 0">
-      <freejoint name="{name}"/>
-      <geom name="{name}_bottom" type="cylinder" pos="0 0 0.0015" size="{r} 0.0015"
-            mass="0.02" rgba="{rgba}"/>
-{walls}
-    </body>"""
-
 
 def upright_cos(quat: np.ndarray) -> float:
     """z component of a body's z axis from its quaternion (w, x, y, z): cos of its tilt."""
     return 1.0 - 2.0 * (quat[1] ** 2 + quat[2] ** 2)
 
 
-def cups_xml() -> str:
-    """MJCF bodies of the two cups."""
-    return "\n".join(
-        _CUP.format(
-            name=name,
-            r=CUP_R_BOTTOM,
-            rgba=rgba,
-            walls=tapered_wall_xml(
-                name,
-                CUP_R_BOTTOM,
-                CUP_R_TOP,
-                CUP_HEIGHT,
-                CUP_WALL,
-                CUP_SEGMENTS,
-                CUP_MASS - 0.02,
-                rgba,
-            ),
+def add_cups(spec: mujoco.MjSpec) -> None:
+    """Add the two cups to ``spec``'s world: per name of ``CUP_NAMES`` a free body (and free
+    joint) of that name with a ``<name>_bottom`` disc and a tapered wall of ``CUP_SEGMENTS``
+    boxes (see :func:`vfp_envs.bimanual.add_tapered_wall`); resets place them."""
+    for name, rgba in zip(CUP_NAMES, _CUP_COLOURS, strict=True):
+        cup = spec.worldbody.add_body(name=name, pos=[0.5, 0, 0])
+        cup.add_freejoint(name=name)
+        cup.add_geom(
+            name=f"{name}_bottom",
+            type=mujoco.mjtGeom.mjGEOM_CYLINDER,
+            pos=[0, 0, 0.0015],
+            size=[CUP_R_BOTTOM, 0.0015, 0],
+            mass=0.02,
+            rgba=list(rgba),
         )
-        for name, rgba in zip(CUP_NAMES, _CUP_COLOURS, strict=True)
-    )
+        add_tapered_wall(
+            cup, name, CUP_R_BOTTOM, CUP_R_TOP, CUP_HEIGHT, CUP_WALL, CUP_SEGMENTS,
+            CUP_MASS - 0.02, rgba,
+        )  # fmt: skip
 
 
 class CupsNestingEnv(BimanualEnv):
@@ -157,18 +151,22 @@ class CupsNestingEnv(BimanualEnv):
       :class:`vfp_envs.bimanual.BimanualEnv`). Evaluation never perturbs.
 
     ## Version history
-    - v0: initial release; 2026-12-15: relative rows 30-44 added (``relative_obs=False``
-      gives the first layout).
+    - v0: initial release.
     """
 
     num_modes = NUM_MODES
     mode_names = MODE_NAMES
+    task_spec = TaskSpec(
+        expert="demos.experts.bimanual:CupsNestingExpert",
+        dataset_name="cups-nesting",
+        demo_env_kwargs={"action_noise": 0.001},
+    )
     object_names = CUP_NAMES
     poses_option = "cup_poses"
     lift_height = LIFT_HEIGHT
     scene_name = "vfp_cups_nesting"
 
-    objects_xml = staticmethod(cups_xml)
+    add_objects = staticmethod(add_cups)
 
     def _random_poses(self) -> np.ndarray:
         return self._upright_poses(CUP_STARTS, (0.0, 2 * math.pi), 0.0)

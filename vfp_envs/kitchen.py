@@ -12,6 +12,7 @@ import numpy as np
 from gymnasium import spaces
 
 from vfp_envs.base import check_render_mode, validated_action
+from vfp_envs.task import MultiModalTask, TaskSpec
 
 #: The seven tasks, in the fixed order that defines task (and mode) indices.
 TASKS = (
@@ -53,16 +54,17 @@ def kitchen_model_path() -> Path:
     return (path / "kitchen_env_model.xml").resolve()
 
 
-class KitchenEnv(gym.Env):
+class KitchenEnv(MultiModalTask, gym.Env):
     """Franka Kitchen with seven tasks; the behaviour mode is the task done first.
 
     ## Description
-    A thin wrapper of Gymnasium-Robotics ``FrankaKitchen-v1`` (the D4RL / Relay Policy
-    Learning kitchen: a 9-DoF Franka Panda in front of a microwave, a kettle, a light switch,
-    a slide cabinet, a hinge cabinet and four oven knobs). All seven tasks are active; the
-    wrapped env never terminates by itself (``terminate_on_tasks_completed=False``), this env
-    decides. A task is completed when its object joints are within 0.3 (Euclidean norm) of the
-    goal, as in the wrapped env; a completed task stays counted even if it is undone later.
+    A thin wrapper of Gymnasium-Robotics' ``FrankaKitchen-v1`` (gymnasium-robotics 1.4.2; the
+    D4RL / Relay Policy Learning kitchen: a 9-DoF Franka Panda in front of a microwave, a
+    kettle, a light switch, a slide cabinet, a hinge cabinet and four oven knobs). All seven
+    tasks are active; the wrapped env never terminates by itself
+    (``terminate_on_tasks_completed=False``), this env decides. A task is completed when its
+    object joints are within 0.3 (Euclidean norm) of the goal, as in the wrapped env; a
+    completed task stays counted even if it is undone later.
 
     ## Action space
     `Box(-1, 1, (9,), float32)`, as the wrapped env: joint-velocity commands. The simulator's
@@ -104,8 +106,7 @@ class KitchenEnv(gym.Env):
     Reward per step = number of tasks newly completed on that step. ``info["is_success"]`` is
     True once 4 tasks are completed (all of ``tasks`` when fewer are given); the episode then
     *terminates* (success is the end of a demonstration: the remaining tasks are not asked
-    for). Registered with ``max_episode_steps=650`` (truncation): 22% more than the longest
-    of 40 random-order scripted 4-task demos (532 steps; mean 347).
+    for). Registered with ``max_episode_steps=650`` (truncation).
 
     ## Modes
     ``info["mode"]`` is -1 until a task is completed, then the index in ``TASKS`` of the
@@ -128,7 +129,7 @@ class KitchenEnv(gym.Env):
     the wrapped env's fixed initial state.
 
     ## Version history
-    - v0: initial release (Gymnasium-Robotics 1.4.2 ``FrankaKitchen-v1``).
+    - v0: initial release.
     """
 
     metadata: ClassVar[dict[str, Any]] = {"render_modes": ["rgb_array"], "render_fps": 12}
@@ -139,6 +140,7 @@ class KitchenEnv(gym.Env):
     #: The evaluator's mode statistics (entropy over the first task) count every episode that
     #: completed a task, not only successful ones (a first task is a choice made either way).
     modes_need_success = False
+    task_spec = TaskSpec(expert="demos.experts.kitchen:KitchenExpert", dataset_name="kitchen")
 
     def __init__(
         self,
@@ -218,7 +220,9 @@ class KitchenEnv(gym.Env):
         if self.render_mode is None:
             gym.logger.warn("render() called with render_mode=None; pass render_mode='rgb_array'")
             return None
-        return self._kitchen.render()
+        frame = self._kitchen.render()
+        self.close_at_exit()
+        return frame
 
     def close(self) -> None:
         self._kitchen.close()
@@ -234,8 +238,8 @@ class KitchenEnv(gym.Env):
             height=self.height,
         )
 
-    def _validate_action(self, action: Any) -> np.ndarray:
-        """``action`` as float64 [9], or ``ValueError`` before the simulator is touched."""
+    def _validate_action(self, action: Any) -> list[float]:
+        """``action`` as 9 floats, or ``ValueError`` before the simulator is touched."""
         return validated_action(action, self.action_space, "KitchenEnv")
 
     def _get_info(self) -> dict[str, Any]:

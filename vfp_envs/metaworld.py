@@ -15,6 +15,7 @@ import numpy as np
 from gymnasium import spaces
 
 from vfp_envs.base import check_render_mode, validated_action
+from vfp_envs.task import MultiModalTask, TaskSpec
 
 #: Meta-World's own single-task id; resolved to :data:`ENV_ID` with the same ``env_name``.
 METAWORLD_MT1_ID = "Meta-World/MT1"
@@ -95,7 +96,7 @@ def resolve_env(env_id: str, env_kwargs: dict[str, Any] | None = None) -> tuple[
     return ENV_ID, kwargs
 
 
-class MetaWorldEnv(gym.Env):
+class MetaWorldEnv(MultiModalTask, gym.Env):
     """One Meta-World v3 task (Sawyer arm), goal observed, fresh object and goal positions at
     every seeded reset - the setting of DP3 and FlowPolicy (and so of VFP's Table I).
 
@@ -125,9 +126,9 @@ class MetaWorldEnv(gym.Env):
     episode length; Meta-World's own is 500).
 
     ## Modes
-    None: a Meta-World task has one scripted behaviour, and no discrete choice of the demos
-    was found that would label a mode, so ``info["mode"]`` is always -1, ``num_modes`` 0 and
-    the behaviour entropy is not reported.
+    None: a Meta-World task has one scripted behaviour with no discrete choice that would
+    label a mode, so ``info["mode"]`` is always -1, ``num_modes`` 0 and the behaviour entropy
+    is not reported.
 
     ## Arguments
     - ``env_name`` (required): the task, e.g. ``"hammer"`` (``"hammer-v3"`` also accepted);
@@ -135,10 +136,18 @@ class MetaWorldEnv(gym.Env):
       :data:`TASK_GROUPS`.
     - ``render_mode``: ``None`` or ``"rgb_array"``; ``width``, ``height``, ``camera_name``
       (Meta-World's cameras, default ``"corner2"``, DP3's).
+
+    ## Version history
+    - v0: initial release.
     """
 
     metadata: ClassVar[dict[str, Any]] = {"render_modes": ["rgb_array"], "render_fps": 80}
     num_modes = 0
+    task_spec = TaskSpec(
+        expert="demos.experts.metaworld:MetaWorldExpert",
+        dataset_name="metaworld-{env_name}",
+        protocol="metaworld",
+    )
     mode_names: tuple[str, ...] = ()
 
     def __init__(
@@ -196,12 +205,14 @@ class MetaWorldEnv(gym.Env):
         if self.render_mode is None:
             gym.logger.warn("render() called with render_mode=None; pass render_mode='rgb_array'")
             return None
-        return self._mw.render()
+        frame = self._mw.render()
+        self.close_at_exit()
+        return frame
 
     def close(self) -> None:
         self._mw.close()
 
-    def _validate_action(self, action: Any) -> np.ndarray:
+    def _validate_action(self, action: Any) -> list[float]:
         return validated_action(action, self.action_space, f"MetaWorldEnv {self.env_name}")
 
 

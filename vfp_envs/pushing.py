@@ -8,6 +8,7 @@ import numpy as np
 
 from vfp_envs.boxes import BoxTaskEnv, marker_disc
 from vfp_envs.rod import START_XY
+from vfp_envs.task import TaskSpec
 
 #: Target centres (x, y), metres (D3IL).
 TARGETS = ((0.42, 0.30), (0.63, 0.30))
@@ -78,9 +79,8 @@ class PushingEnv(BoxTaskEnv):
     ## Rewards and success
     Reward is 1.0 on the step that succeeds, 0 otherwise. The episode terminates with
     ``info["is_success"] = True`` when both box centres are within 0.05 m of the two targets,
-    in either assignment. Registered with ``max_episode_steps=420`` (D3IL uses 400; the scripted
-    expert needs at most ~330, and the limit keeps >= 25% slack). A simulator instability
-    raises ``RuntimeError``.
+    in either assignment. Registered with ``max_episode_steps=420`` (D3IL uses 400). A simulator
+    instability raises ``RuntimeError``.
 
     ## Modes
     ``info["mode"]`` is -1 until the first box comes within 0.05 m of a target, then
@@ -99,23 +99,25 @@ class PushingEnv(BoxTaskEnv):
       action before it is applied, redrawn from ``np_random`` every ``noise_hold`` steps
       (default 0: none). For recording demonstrations only (DART, Laskey et al. 2017): the
       dataset keeps the expert's clean action while the perturbed states show how the expert
-      corrects the desired position, the rod and the box. On noise-free demonstrations the
-      desired position always sits where the previous action put it, so the action is
-      predicted by the coarse state (the path) and a policy learns none of the correction: DP
-      then pushes open-loop and loses the box. ``vfp demos generate vfp/Pushing-v0`` records
-      with 0.004 unless told otherwise (``demos.writer.DEMO_ENV_KWARGS``); evaluate with the
-      default.
-    - ``noise_hold``: steps each perturbation is held (default 1; held perturbations of 4 mm for
-      6 steps gave demonstrations DP fitted worse).
+      corrects the desired position, the rod and the box (without perturbations the desired
+      position always sits where the previous action put it, and the demonstrations show no
+      correction). ``vfp demos generate vfp/Pushing-v0`` records with 0.004 unless told
+      otherwise (``task_spec.demo_env_kwargs``); evaluate with the default.
+    - ``noise_hold``: steps each perturbation is held (default 1).
 
     ## Version history
-    - v0: initial release; the rod-relative features (indices 12-21) were added to it on
-      2026-12-15 (a policy with min-max normalised absolute coordinates imitated the approach but
-      not the pushing feedback).
+    - v0: initial release.
     """
 
     num_modes = NUM_MODES
     mode_names = MODE_NAMES
+    task_spec = TaskSpec(
+        expert="demos.experts.pushing:PushingExpert",
+        dataset_name="pushing",
+        demo_env_kwargs={"action_noise": 0.004},
+        n_action_steps=2,
+        rollouts_per_context=4,
+    )
     relative_features = True
 
     def __init__(
@@ -127,7 +129,7 @@ class PushingEnv(BoxTaskEnv):
         noise_hold: int = 1,
     ) -> None:
         markers = [
-            marker_disc(f"target_{name}", xy, TARGET_RADIUS, "0.55 0.55 0.55 0.45")
+            marker_disc(f"target_{name}", xy, TARGET_RADIUS, (0.55, 0.55, 0.55, 0.45))
             for name, xy in zip(TARGET_NAMES, TARGETS, strict=True)
         ]
         super().__init__(

@@ -19,17 +19,25 @@ MAX_DELTA = 0.01
 START_XY = (0.525, -0.28)
 #: Rod radius, metres.
 ROD_RADIUS = 0.01
+#: Names of the rod's slide joints along x and y (every rod scene has them).
+ROD_JOINTS = ("rod_x", "rod_y")
 
 
 class RodTaskEnv(MujocoTaskEnv):
     """Base of the tasks driven by the planar rod: moves the desired position by an action.
 
     Subclasses set ``workspace`` (x_min, x_max, y_min, y_max) and optionally ``leash`` (largest
-    per-axis distance of the desired position from the rod, metres; ``None``: unlimited).
+    per-axis distance of the desired position from the rod, metres; ``None``: unlimited); their
+    scene names the rod's slide joints ``ROD_JOINTS``. Arguments as :class:`MujocoTaskEnv`.
     """
 
     workspace: tuple[float, float, float, float] = (0.2, 0.85, -0.35, 0.45)
     leash: float | None = None
+
+    def __init__(self, *args, **kwargs) -> None:
+        super().__init__(*args, **kwargs)
+        #: qpos addresses of the rod's x and y joints.
+        self._rod_x, self._rod_y = (int(self.model.joint(j).qposadr[0]) for j in ROD_JOINTS)
 
     def _move_desired(self, action: object) -> tuple[float, float]:
         """Validate ``action`` (``ValueError``, state untouched), clip it to ``MAX_DELTA``,
@@ -40,7 +48,7 @@ class RodTaskEnv(MujocoTaskEnv):
         dx = min(max(dx + min(max(a0, -MAX_DELTA), MAX_DELTA), x_min), x_max)
         dy = min(max(dy + min(max(a1, -MAX_DELTA), MAX_DELTA), y_min), y_max)
         if self.leash is not None:
-            rx, ry = self._qpos[0], self._qpos[1]
+            rx, ry = self._qpos[self._rod_x], self._qpos[self._rod_y]
             dx = min(max(dx, rx - self.leash), rx + self.leash)
             dy = min(max(dy, ry - self.leash), ry + self.leash)
         self._desired = (dx, dy)
@@ -56,4 +64,4 @@ class RodTaskEnv(MujocoTaskEnv):
     @property
     def rod_xy(self) -> np.ndarray:
         """Current rod position (x, y), metres (a copy)."""
-        return self.data.qpos[:2].copy()
+        return self.data.qpos[[self._rod_x, self._rod_y]]

@@ -10,6 +10,7 @@ import numpy as np
 
 from vfp_envs.boxes import BoxTaskEnv, marker_rect
 from vfp_envs.rod import START_XY
+from vfp_envs.task import TaskSpec
 
 #: Colour zones (x range, y range), metres (D3IL): a box is sorted when its centre is inside
 #: the zone of its colour.
@@ -86,8 +87,6 @@ class SortingEnv(BoxTaskEnv):
 
     Indices 0 to B - 1 are the layout every box task shares; the rest repeat, relative to the
     rod, what pushing is a feedback on, as in ``vfp/Pushing-v0`` (``BoxTaskEnv.relative_features``).
-    DP (500 DART demos, 12,000 steps) sorted 0.75 boxes per Sorting-4 episode with them and
-    0.10 without (20 episodes each; 0.56 on 100 with them; no episode sorted all four).
 
     ## Rewards and success
     Reward per step = number of boxes that entered their zone for the first time on it (so
@@ -117,12 +116,19 @@ class SortingEnv(BoxTaskEnv):
       default 0.
 
     ## Version history
-    - v0: initial release; the rod-relative features (indices ``4 + 4 * num_boxes`` on) were
-      added to it on 2026-12-15 (datasets recorded before have ``4 + 4 * num_boxes`` values).
+    - v0: initial release.
     """
 
     #: What an episode's return counts (``vfp compare`` reports its mean).
     return_label = "boxes sorted / episode"
+    task_spec = TaskSpec(
+        expert="demos.experts.pushing:SortingExpert",
+        dataset_name="sorting-{num_boxes}",
+        dataset_name_defaults={"num_boxes": 4},
+        demo_env_kwargs={"action_noise": 0.004},
+        n_action_steps=2,
+        rollouts_per_context=4,
+    )
     #: The observation carries the rod-relative features (``BoxTaskEnv``).
     relative_features = True
 
@@ -142,8 +148,8 @@ class SortingEnv(BoxTaskEnv):
             (f"blue_{i}", "blue") for i in range(half)
         ]
         markers = [
-            marker_rect("zone_red", *RED_ZONE, "0.9 0.4 0.4 0.35"),
-            marker_rect("zone_blue", *BLUE_ZONE, "0.4 0.5 0.9 0.35"),
+            marker_rect("zone_red", *RED_ZONE, (0.9, 0.4, 0.4, 0.35)),
+            marker_rect("zone_blue", *BLUE_ZONE, (0.4, 0.5, 0.9, 0.35)),
         ]
         super().__init__(
             f"vfp_sorting_{num_boxes}",

@@ -5,15 +5,17 @@ from __future__ import annotations
 import math
 from typing import Any
 
+import mujoco
 import numpy as np
 
-from vfp_envs.bimanual import GRIPPER_NAMES, BimanualEnv, tapered_wall_xml
+from vfp_envs.bimanual import GRIPPER_NAMES, BimanualEnv, add_tapered_wall
+from vfp_envs.task import TaskSpec
 
 #: Tube (capsule lying along its body's y axis): radius, half-length of the cylinder, mass.
 TUBE_RADIUS, TUBE_HALF_LENGTH, TUBE_MASS = 0.012, 0.04, 0.05
 #: Names of the tubes (and their colours), in observation order.
 TUBE_NAMES = ("blue", "red")
-_TUBE_COLOURS = ("0.2 0.35 0.85 1", "0.85 0.2 0.2 1")
+_TUBE_COLOURS = ((0.2, 0.35, 0.85, 1.0), (0.85, 0.2, 0.2, 1.0))
 #: Fixed bucket (static, so its walls make no contacts with the table): axis x-y, wall centre
 #: radius at the base and the rim, height, metres.
 BUCKET_XY, BUCKET_R_BOTTOM, BUCKET_R_TOP, BUCKET_HEIGHT = (0.5, 0.0), 0.08, 0.09, 0.05
@@ -34,29 +36,43 @@ MODE_NAMES = tuple(
     f"{TUBE_NAMES[first]} first, {GRIPPER_NAMES[g]} hand" for first in range(2) for g in range(2)
 )
 
-_TUBE = """    <body name="{name}" pos="0.5 0 {r}">
-      <freejoint name="{name}"/>
-      <geom name="{name}" type="capsule" fromto="0 -{h} 0 0 {h} 0" size="{r}" mass="{mass}"
-            friction="1 0.005 0.0001" rgba="{rgba}"/>
-    </body>"""
-_BUCKET = """    <body name="bucket" pos="{x} {y} 0">
-      <geom name="bucket_bottom" type="cylinder" pos="0 0 0.0015" size="{r} 0.0015"
-            friction="1 0.005 0.0001" rgba="0.55 0.55 0.5 1"/>
-{walls}
-    </body>"""
+#: Colour of the bucket (RGBA).
+_BUCKET_COLOUR = (0.55, 0.55, 0.5, 1.0)
+#: Friction of the tubes and the bucket (sliding, torsional, rolling).
+_FRICTION = (1.0, 0.005, 0.0001)
 
 
-def tubes_xml() -> str:
-    """MJCF bodies of the bucket and the two tubes."""
-    walls = tapered_wall_xml(
-        "bucket", BUCKET_R_BOTTOM, BUCKET_R_TOP, BUCKET_HEIGHT, 0.004, 24, 0.2, "0.55 0.55 0.5 1"
+def add_tubes(spec: mujoco.MjSpec) -> None:
+    """Add the fixed bucket (a ``bucket_bottom`` disc and a tapered wall of 24 boxes, see
+    :func:`vfp_envs.bimanual.add_tapered_wall`) and the two tubes (per name of ``TUBE_NAMES``
+    a free body, free joint and capsule geom of that name; resets place them) to ``spec``'s
+    world."""
+    world = spec.worldbody
+    bucket = world.add_body(name="bucket", pos=[BUCKET_XY[0], BUCKET_XY[1], 0])
+    bucket.add_geom(
+        name="bucket_bottom",
+        type=mujoco.mjtGeom.mjGEOM_CYLINDER,
+        pos=[0, 0, 0.0015],
+        size=[BUCKET_R_BOTTOM, 0.0015, 0],
+        friction=list(_FRICTION),
+        rgba=list(_BUCKET_COLOUR),
     )
-    bucket = _BUCKET.format(x=BUCKET_XY[0], y=BUCKET_XY[1], r=BUCKET_R_BOTTOM, walls=walls)
-    tubes = [
-        _TUBE.format(name=n, r=TUBE_RADIUS, h=TUBE_HALF_LENGTH, mass=TUBE_MASS, rgba=c)
-        for n, c in zip(TUBE_NAMES, _TUBE_COLOURS, strict=True)
-    ]
-    return "\n".join([bucket, *tubes])
+    add_tapered_wall(
+        bucket, "bucket", BUCKET_R_BOTTOM, BUCKET_R_TOP, BUCKET_HEIGHT, 0.004, 24, 0.2,
+        _BUCKET_COLOUR,
+    )  # fmt: skip
+    for name, rgba in zip(TUBE_NAMES, _TUBE_COLOURS, strict=True):
+        tube = world.add_body(name=name, pos=[0.5, 0, TUBE_RADIUS])
+        tube.add_freejoint(name=name)
+        tube.add_geom(
+            name=name,
+            type=mujoco.mjtGeom.mjGEOM_CAPSULE,
+            fromto=[0, -TUBE_HALF_LENGTH, 0, 0, TUBE_HALF_LENGTH, 0],
+            size=[TUBE_RADIUS, 0, 0],
+            mass=TUBE_MASS,
+            friction=list(_FRICTION),
+            rgba=list(rgba),
+        )
 
 
 class TubesPlacementEnv(BimanualEnv):
@@ -116,18 +132,22 @@ class TubesPlacementEnv(BimanualEnv):
     demonstrations: ``vfp demos generate`` uses 2 mm; see :class:`vfp_envs.bimanual.BimanualEnv`).
 
     ## Version history
-    - v0: initial release (tubes lying; standing tubes were not reliable, see the notes);
-      2026-12-15: relative rows 30-44 added (``relative_obs=False`` gives the first layout).
+    - v0: initial release.
     """
 
     num_modes = NUM_MODES
     mode_names = MODE_NAMES
+    task_spec = TaskSpec(
+        expert="demos.experts.bimanual:TubesPlacementExpert",
+        dataset_name="tubes-placement",
+        demo_env_kwargs={"action_noise": 0.002},
+    )
     object_names = TUBE_NAMES
     poses_option = "tube_poses"
     lift_height = LIFT_HEIGHT
     scene_name = "vfp_tubes_placement"
 
-    objects_xml = staticmethod(tubes_xml)
+    add_objects = staticmethod(add_tubes)
 
     def _random_poses(self) -> np.ndarray:
         return self._upright_poses(TUBE_STARTS, (-TUBE_YAW, TUBE_YAW), TUBE_RADIUS)

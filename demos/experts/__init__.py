@@ -1,7 +1,8 @@
-"""Scripted experts, one per task, looked up by env id."""
+"""Scripted experts, one per task; a task names its expert in its ``TaskSpec``."""
 
 from __future__ import annotations
 
+import importlib
 import inspect
 
 from demos.experts.avoiding import AvoidingExpert
@@ -11,35 +12,33 @@ from demos.experts.kitchen import KitchenExpert
 from demos.experts.metaworld import MetaWorldExpert
 from demos.experts.pushing import PushingExpert, SortingExpert
 
-#: env id -> expert class
-EXPERTS: dict[str, type[ScriptedExpert]] = {
-    cls.env_id: cls
-    for cls in (
-        AvoidingExpert,
-        PushingExpert,
-        SortingExpert,
-        KitchenExpert,
-        MetaWorldExpert,
-        CupsNestingExpert,
-        TubesPlacementExpert,
-    )
-}
+
+def expert_class(env_id: str) -> type[ScriptedExpert]:
+    """The scripted expert class the task ``env_id`` names in its ``TaskSpec.expert``;
+    ``ValueError`` when the task names none."""
+    from vfp_envs import task_spec
+
+    entry = task_spec(env_id).expert
+    if entry is None:
+        raise ValueError(
+            f"no scripted expert for env id {env_id!r}: its task declares none "
+            "(TaskSpec.expert); every vfp/* task has one"
+        )
+    module, _, name = entry.partition(":")
+    cls = getattr(importlib.import_module(module), name)
+    if not (isinstance(cls, type) and issubclass(cls, ScriptedExpert)):
+        raise TypeError(f"{entry} (the expert of {env_id}) is not a demos.ScriptedExpert")
+    return cls
 
 
 def make_expert(env_id: str, env_kwargs: dict | None = None) -> ScriptedExpert:
-    """Expert for ``env_id`` (made with ``gym.make(env_id, **env_kwargs)``); ``ValueError``
-    listing the ids that have one otherwise. The env arguments the expert's constructor takes
-    (Sorting's ``num_boxes``, Meta-World's ``env_name``) are passed on; ``Meta-World/MT1`` is
-    resolved to ``vfp/MetaWorld-v0`` first."""
+    """Expert for ``env_id`` (made with ``gym.make(env_id, **env_kwargs)``). The env arguments
+    the expert's constructor takes (Sorting's ``num_boxes``, Meta-World's ``env_name``) are
+    passed on; ``Meta-World/MT1`` is resolved to ``vfp/MetaWorld-v0`` first."""
     from vfp_envs import resolve_env
 
     env_id, env_kwargs = resolve_env(env_id, env_kwargs)
-    try:
-        cls = EXPERTS[env_id]
-    except KeyError:
-        raise ValueError(
-            f"no scripted expert for env id {env_id!r}; experts exist for {sorted(EXPERTS)}"
-        ) from None
+    cls = expert_class(env_id)
     accepted = inspect.signature(cls).parameters
     return cls(**{k: v for k, v in env_kwargs.items() if k in accepted})
 
@@ -47,12 +46,12 @@ def make_expert(env_id: str, env_kwargs: dict | None = None) -> ScriptedExpert:
 __all__ = [
     "AvoidingExpert",
     "CupsNestingExpert",
-    "EXPERTS",
     "KitchenExpert",
     "MetaWorldExpert",
     "PushingExpert",
     "ScriptedExpert",
     "SortingExpert",
     "TubesPlacementExpert",
+    "expert_class",
     "make_expert",
 ]

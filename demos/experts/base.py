@@ -26,16 +26,20 @@ class ScriptedExpert(abc.ABC):
 
     def reset(self, obs: np.ndarray, rng: np.random.Generator, mode: int | None = None) -> int:
         """Start a new episode from ``obs`` in ``mode`` (drawn uniformly when ``None``)."""
-        if mode is None:
-            mode = int(rng.integers(self.num_modes))
-        elif not (isinstance(mode, int | np.integer) and 0 <= mode < self.num_modes):
-            raise ValueError(
-                f"mode {mode!r} is not valid for {self.env_id}; expected an int in "
-                f"0..{self.num_modes - 1} ({self.describe_modes()})"
-            )
-        self.mode = int(mode)
+        self.mode = int(rng.integers(self.num_modes)) if mode is None else self.check_mode(mode)
         self._plan(np.asarray(obs, dtype=np.float64), rng)
         return self.mode
+
+    def check_mode(self, mode: object) -> int:
+        """``mode`` as an int, or ``ValueError`` naming it and listing the valid modes."""
+        if isinstance(mode, bool) or not (
+            isinstance(mode, int | np.integer) and 0 <= mode < self.num_modes
+        ):
+            raise ValueError(
+                f"mode {mode!r} is not valid for {self.env_id}; valid modes are "
+                f"{self.describe_modes()}"
+            )
+        return int(mode)
 
     def describe_modes(self) -> str:
         """Readable list of the valid modes, for error messages."""

@@ -2,9 +2,9 @@
 
 Both controllers push one box at a time to a goal point, seeing only observations.
 
-``FeedbackPusher`` (Pushing) makes every action a function of the last two observations, so a
-policy that sees just those can imitate it (no replan timer, phase hysteresis or back-off
-counter the policy cannot see):
+``FeedbackPusher`` (Pushing) makes every action a function of the current observation (given
+the box it pushes and its goal), so a policy that sees the observations can imitate it (no
+replan timer, phase hysteresis or back-off counter the policy cannot see):
 
 1. **Box route**: from the box to its goal around the other boxes (``BOX_CLEARANCES``; a box
    shoved into another is the main hazard of these tasks) and ``BOX_MARGIN`` inside the
@@ -12,8 +12,7 @@ counter the policy cannot see):
    push direction d points from the box to its route ``BOX_LOOKAHEAD`` ahead.
 2. **Push** while the rod is in the cone behind the box (``CONE_ANGLE``, ``CONE_RANGE``): along
    d at ``FEEDBACK_PUSH_SPEED``, correcting sideways toward the box's centre line
-   (``FEEDBACK_LATERAL_GAIN``; optionally plus an offset toward the side the box drifts to,
-   ``FEEDBACK_DRIFT_LEAD``), slower the farther off the line it is.
+   (``FEEDBACK_LATERAL_GAIN``), slower the farther off the line it is.
 3. **Travel** otherwise: out of any box's ``ROD_CLEARANCE`` circle radially, then along the
    tangent route around the boxes to the park point ``PARK_BEHIND`` behind the box.
 
@@ -98,11 +97,10 @@ TANGENT_SIDES = 24
 #: behind the box (degrees) and this close to the box centre (metres; the park point is
 #: 0.075 behind).
 CONE_ANGLE, CONE_RANGE = 30.0, 0.09
-#: ``FeedbackPusher``'s sideways correction (as ``LATERAL_GAIN``, ``DRIFT_LEAD``), measured on
-#: 60-100 Pushing seeds: 0.35 / 6.0 wobbled (box paths 9.6% longer than straight) and lost the
-#: box 0.78 times per episode; 0.5 / 3.0 gave 5.7% and none; 0.8 / 0 (no velocity term: the
-#: action is a function of one observation) 8.7% and none, with the smoothest actions.
-FEEDBACK_LATERAL_GAIN, FEEDBACK_DRIFT_LEAD = 0.8, 0.0
+#: ``FeedbackPusher``'s sideways correction: gain on the box's offset from the push line (as
+#: ``LATERAL_GAIN``, but with no term on the box's velocity, so that the action is a function
+#: of one observation).
+FEEDBACK_LATERAL_GAIN = 0.8
 #: ``FeedbackPusher``'s push speed, metres per step: a policy executing 8-step action chunks
 #: corrects the box once per 8 x this of push, so a slower push leaves it more corrections per
 #: centimetre before the box turns away. 0.0035 keeps the longest of 100 episodes at ~330 of
@@ -480,8 +478,8 @@ class FeedbackPusher(_Pusher):
        point ``BOX_LOOKAHEAD`` along it);
     2. if the rod is in the push cone behind the box (at most ``CONE_ANGLE`` off -d and
        ``CONE_RANGE`` from the box centre) it pushes along d at ``FEEDBACK_PUSH_SPEED``, correcting
-       sideways toward the box's centre line plus an offset toward the side the box drifts to
-       (its velocity: the difference of two observations), slower the farther it is off;
+       sideways toward the box's centre line (``FEEDBACK_LATERAL_GAIN``), slower the farther it
+       is off;
     3. otherwise it travels at ``TRAVEL_SPEED`` along the tangent route around the boxes
        (``ROD_CLEARANCE``) to the park point ``PARK_BEHIND`` behind the box, leaving a box's
        clearance circle radially first when it is inside one.
@@ -512,7 +510,7 @@ class FeedbackPusher(_Pusher):
         return _along(path, box, BOX_LOOKAHEAD)
 
     def act(self, obs: np.ndarray) -> np.ndarray | None:
-        desired, rod, boxes, box, velocity = self._observe(obs)
+        desired, rod, boxes, box, _ = self._observe(obs)
         remaining = float(np.linalg.norm(self.goal - box))
         if remaining < GOAL_TOLERANCE or self.steps > MAX_PUSH_STEPS:
             return None
@@ -526,11 +524,10 @@ class FeedbackPusher(_Pusher):
         if not pushing and remaining < FINISH_RADIUS:
             return None  # near enough; going round again for the last centimetre is not worth it
         if pushing:
-            drift = float(np.clip(FEEDBACK_DRIFT_LEAD * (velocity @ n), -DRIFT_CAP, DRIFT_CAP))
             speed = min(FEEDBACK_PUSH_SPEED * self.speed, remaining * 0.5 + 1e-3)
             speed *= 1.0 - abs(lateral) / reach  # re-centre before pushing on
             self.regime = "push"
-            move = speed * d + FEEDBACK_LATERAL_GAIN * (lateral + drift) * n
+            move = speed * d + FEEDBACK_LATERAL_GAIN * lateral * n
             return BoxPusher._toward(desired, rod + LEAD * move, MAX_DELTA)
         self.regime = "travel"
         step = TRAVEL_SPEED * self.speed
@@ -550,16 +547,12 @@ class FeedbackPusher(_Pusher):
 class _SequentialPushExpert(ScriptedExpert):
     """Runs a list of (box index, goal) pushes, then re-pushes boxes that drifted."""
 
-    #: Push with ``FeedbackPusher`` (actions a function of the observation) instead of
-    #: ``BoxPusher``.
-    feedback = False
+    def _make_pusher(self, speed: float) -> _Pusher:
+        """The controller that pushes one box at a time, its speeds scaled by ``speed``."""
+        raise NotImplementedError
 
     def _start_plan(self, obs: np.ndarray, rng: np.random.Generator, plan) -> None:
-        speed = float(rng.uniform(*SPEED_FACTOR))
-        if self.feedback:
-            self.pusher = FeedbackPusher(speed=speed)
-        else:
-            self.pusher = BoxPusher(GridPlanner(), speed=speed)
+        self.pusher = self._make_pusher(float(rng.uniform(*SPEED_FACTOR)))
         self.plan = [
             (i, np.asarray(g) + rng.uniform(-GOAL_JITTER, GOAL_JITTER, 2)) for i, g in plan
         ]
@@ -597,7 +590,9 @@ class PushingExpert(_SequentialPushExpert):
 
     env_id = "vfp/Pushing-v0"
     num_modes = PUSHING_MODES
-    feedback = True
+
+    def _make_pusher(self, speed: float) -> FeedbackPusher:
+        return FeedbackPusher(speed=speed)
 
     @property
     def mode_names(self) -> tuple[str, ...]:
@@ -657,6 +652,9 @@ class SortingExpert(_SequentialPushExpert):
 
     def act(self, obs: np.ndarray) -> np.ndarray:
         return super().act(self._absolute(obs))
+
+    def _make_pusher(self, speed: float) -> BoxPusher:
+        return BoxPusher(GridPlanner(), speed=speed)
 
     def _plan(self, obs: np.ndarray, rng: np.random.Generator) -> None:
         obs = self._absolute(obs)

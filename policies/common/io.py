@@ -2,29 +2,18 @@
 
 from __future__ import annotations
 
-import ctypes
 import os
 import shutil
 import tempfile
-import uuid
 from collections.abc import Callable
 from pathlib import Path
 
 import torch
 from safetensors.torch import load_file
 
+from demos.io import swap_into_place
+
 __all__ = ["atomic_write_dir", "cpu_state_dict", "read_safetensors"]
-
-
-def _exchange(a: Path, b: Path) -> bool:
-    """Atomically swap two directories with Linux ``renameat2(RENAME_EXCHANGE)``, if available."""
-    try:
-        libc = ctypes.CDLL(None, use_errno=True)
-        renameat2 = libc.renameat2
-    except (AttributeError, OSError, TypeError):
-        return False
-    at_fdcwd, rename_exchange = -100, 2
-    return renameat2(at_fdcwd, os.fsencode(a), at_fdcwd, os.fsencode(b), rename_exchange) == 0
 
 
 def atomic_write_dir(target: str | os.PathLike, write: Callable[[Path], None]) -> Path:
@@ -45,24 +34,19 @@ def atomic_write_dir(target: str | os.PathLike, write: Callable[[Path], None]) -
     tmp = Path(tempfile.mkdtemp(prefix=f".{target.name}.tmp-", dir=target.parent))
     try:
         write(tmp)
-        if not target.exists():
-            os.rename(tmp, target)
-            return target
-        for entry in target.iterdir():
-            if not (tmp / entry.name).exists():
-                if entry.is_dir():
-                    shutil.copytree(entry, tmp / entry.name)
-                else:
-                    shutil.copy2(entry, tmp / entry.name)
-        if not _exchange(tmp, target):
-            backup = target.with_name(f".{target.name}.old-{uuid.uuid4().hex[:8]}")
-            os.rename(target, backup)
-            os.rename(tmp, target)
-            os.rename(backup, tmp)
+        if target.exists():
+            for entry in target.iterdir():
+                if not (tmp / entry.name).exists():
+                    if entry.is_dir():
+                        shutil.copytree(entry, tmp / entry.name)
+                    else:
+                        shutil.copy2(entry, tmp / entry.name)
+        previous = swap_into_place(tmp, target)
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise
-    shutil.rmtree(tmp, ignore_errors=True)  # now holds the previous version
+    if previous is not None:
+        shutil.rmtree(previous, ignore_errors=True)
     return target
 
 

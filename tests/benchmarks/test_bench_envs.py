@@ -102,7 +102,7 @@ def test_env_step_random_actions(benchmark, env_id):
     env.close()
 
 
-@pytest.mark.parametrize("env_id", sorted(set(demos.EXPERTS) & set(vfp_envs.ENV_IDS)))
+@pytest.mark.parametrize("env_id", vfp_envs.ENV_IDS)
 def test_scripted_demo_episodes(benchmark, env_id):
     """Scripted expert episodes (one process), including env resets."""
     env = gym.make(env_id)

@@ -1,0 +1,137 @@
+"""Training budgets (protocols) and ``train_policy``: one policy, one dataset, the task's defaults.
+
+A :class:`Protocol` is the budget a comparison trains and evaluates with: demos, steps per
+policy, training seeds, evaluation rollouts, learning rate. ``vfp compare`` takes one by name
+(``--protocol``), or the task's own (``TaskSpec.protocol``). :func:`train_policy` builds a
+policy with the task's settings for every method (``TaskSpec.n_action_steps``), reads the
+dataset's training windows and runs :func:`policies.train`; ``vfp train`` calls it.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from policies.registry import make_policy
+from policies.trainer import TrainConfig, train
+
+__all__ = ["PROTOCOLS", "Protocol", "dataset_env_id", "get_protocol", "train_policy"]
+
+
+@dataclass(frozen=True)
+class Protocol:
+    """A comparison budget: demos, training steps, seeds and evaluation rollouts."""
+
+    name: str
+    """Name ``--protocol`` selects it by."""
+    n_demos: int
+    """Demonstrations generated for it (its default dataset holds exactly these)."""
+    train_steps: int
+    """Optimiser steps per policy (unless ``policy_steps`` names the policy)."""
+    train_seeds: int
+    """Training seeds per policy (0 .. n - 1); results report their mean and spread."""
+    n_eval_episodes: int
+    """Evaluation rollouts per policy, from ``eval_seed`` on, shared by every policy."""
+    batch_size: int = TrainConfig.batch_size
+    """Windows per optimiser step."""
+    lr: float = TrainConfig.lr
+    """Peak AdamW learning rate."""
+    demo_seed: int = 0
+    """Seed of the demo generator."""
+    eval_seed: int = 10_000
+    """First evaluation seed (held out from the demos' seeds)."""
+    policy_steps: dict[str, int] = field(default_factory=dict)
+    """Per-policy step counts: a method whose step costs more gets fewer, for equal CPU time."""
+
+    def steps_for(self, policy: str) -> int:
+        """Training steps of ``policy`` under this protocol."""
+        return self.policy_steps.get(policy, self.train_steps)
+
+
+PROTOCOLS = {
+    # <= 15 min on 2 CPU cores, demos included (vfp quickstart); equal CPU time per policy: a
+    # step of FP (two velocity passes) or VFP (all K experts + OT) costs ~1.7-2x a DP step.
+    "quickstart": Protocol("quickstart", n_demos=200, train_steps=12000, train_seeds=1,
+                           n_eval_episodes=100, policy_steps={"fp": 8000, "vfp": 7000}),
+    # D3IL-like: more data, 3 training seeds, 480 evaluation rollouts; <= 75 min on 2 cores.
+    "paper": Protocol("paper", n_demos=480, train_steps=16000, train_seeds=3,
+                      n_eval_episodes=480, policy_steps={"fp": 10000, "vfp": 9000}),
+    # Meta-World (DP3 / FlowPolicy: 10 expert demos per task, 20 evaluation episodes), half the
+    # quickstart's steps per policy (the same 12 : 8 : 7 split) so a group of tasks fits a CPU.
+    "metaworld": Protocol("metaworld", n_demos=10, train_steps=6000, train_seeds=1,
+                          n_eval_episodes=20, policy_steps={"fp": 4000, "vfp": 3500}),
+}  # fmt: skip
+
+
+def get_protocol(protocol: str | Protocol) -> Protocol:
+    """``protocol`` itself, or the registered protocol of that name; ``ValueError`` listing the
+    names otherwise."""
+    if isinstance(protocol, Protocol):
+        return protocol
+    if protocol not in PROTOCOLS:
+        raise ValueError(f"unknown protocol {protocol!r}; expected one of {sorted(PROTOCOLS)}")
+    return PROTOCOLS[protocol]
+
+
+def dataset_env_id(dataset_id: str) -> str | None:
+    """The env id a Minari dataset was recorded on (None if it names none)."""
+    import minari
+
+    spec = minari.load_dataset(dataset_id).env_spec
+    return None if spec is None else spec.id
+
+
+def train_policy(
+    name: str,
+    dataset_id: str,
+    out: str | Path,
+    steps: int | None = None,
+    seed: int = 0,
+    preset: str = "d3il",
+    protocol: str | Protocol = "quickstart",
+    batch_size: int | None = None,
+    lr: float | None = None,
+    resume: bool = False,
+    device: str | None = None,
+    overrides: dict[str, Any] | None = None,
+    progress: bool = True,
+    dataset: Any = None,
+    env_id: str | None = None,
+):
+    """Train policy ``name`` (a built-in name or ``"module:Class"``) on a Minari dataset; the EMA
+    policy ends up in ``out``. Returns ``(policy, dataset)``.
+
+    ``steps``, ``batch_size`` and ``lr`` default to ``protocol``'s for this policy. ``env_id``
+    (default: the dataset's own env) selects the task's settings for every method
+    (``TaskSpec.n_action_steps``), which ``overrides`` take precedence over. ``dataset`` is a
+    ``SequenceDataset`` to reuse when its windows match the policy's.
+    """
+    import torch
+
+    import demos
+    import vfp_envs
+
+    proto = get_protocol(protocol)
+    if env_id is None:
+        env_id = dataset_env_id(dataset_id)
+    task = vfp_envs.task_spec(env_id) if env_id is not None else vfp_envs.TaskSpec()
+    overrides = {**task.policy_overrides(), **(overrides or {})}
+    cfg = make_policy(name, obs_dim=1, action_dim=1, preset=preset, **overrides).config
+    windows = (cfg.n_obs_steps, cfg.horizon, cfg.n_action_steps)
+    if dataset is None or (dataset.n_obs_steps, dataset.horizon, dataset.n_action_steps) != windows:
+        dataset = demos.SequenceDataset(
+            dataset_id, n_obs_steps=cfg.n_obs_steps, horizon=cfg.horizon,
+            n_action_steps=cfg.n_action_steps,
+        )  # fmt: skip
+    torch.manual_seed(seed)  # identical initial weights for the same seed
+    policy = make_policy(
+        name, obs_dim=dataset.obs_dim, action_dim=dataset.action_dim, stats=dataset.stats,
+        preset=preset, **overrides,
+    )  # fmt: skip
+    train_cfg = TrainConfig(
+        steps=steps if steps is not None else proto.steps_for(name),
+        batch_size=batch_size if batch_size is not None else proto.batch_size,
+        lr=lr if lr is not None else proto.lr, seed=seed, device=device, progress=progress,
+    )  # fmt: skip
+    return train(policy, dataset, train_cfg, out=out, resume=resume), dataset
