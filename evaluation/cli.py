@@ -199,13 +199,9 @@ def _compare_suite(args: argparse.Namespace, policy_names: list[str]) -> int:
 
 def cmd_diagnose(args: argparse.Namespace) -> int:
     from evaluation.diagnose import diagnose, format_report
+    from policies import dataset_env_id
 
-    env_id = args.env
-    if env_id is None:
-        from demos import load_minari
-
-        spec = load_minari(args.dataset).spec.env_spec
-        env_id = spec.id if spec is not None else None
+    env_id = args.env or dataset_env_id(args.dataset)
     report = diagnose(args.checkpoint, args.dataset, n_windows=args.windows, env_id=env_id)
     text = format_report(report)
     print(text)

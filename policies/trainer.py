@@ -147,8 +147,8 @@ def train(
             stacklevel=2,
         )
     if device.type == "cpu":
-        # Denormal floats made CPU training steps up to 9x slower once weights and gradients
-        # grew small (measured on VFP, 408 vs 45 ms per step); flushing them to zero is harmless.
+        # Denormal floats slow CPU training steps many-fold once weights and gradients grow
+        # small; flushing them to zero is harmless.
         torch.set_flush_denormal(True)
     policy.to(device).train()
     ema = copy.deepcopy(policy).eval().requires_grad_(False)

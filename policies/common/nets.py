@@ -205,8 +205,8 @@ class FiLMResidualMLP(ExpertBackbone):
     ``h = W_in vec(x)``; each of ``depth`` pre-norm blocks computes
     ``h += W_2 mish(FiLM_c(W_1 LN(h)))`` with ``FiLM_c(y) = (1 + scale(c)) * y + shift(c)``;
     the output is ``W_out mish(LN(h))`` reshaped to ``[H, A]``. ``c`` encodes the time step and
-    the flattened observation history once and is shared by all experts. Much cheaper than the
-    conv UNet on a CPU (DESIGN: 20 ms vs 60-270 ms per training step at similar size).
+    the flattened observation history once and is shared by all experts. Several times cheaper
+    per training step than a conv UNet of similar size on a CPU.
 
     Args:
         horizon, action_dim: chunk shape ``[H, A]``.
@@ -264,7 +264,7 @@ class FiLMResidualMLP(ExpertBackbone):
     def forward_routed(self, x: Tensor, t: Tensor, cond: Tensor, expert_index: Tensor) -> Tensor:
         """Each sample through its own expert in ONE batched pass: the samples are grouped by
         expert into a zero-padded ``[K, max group, ...]`` block and every layer is one ``bmm``
-        (a pass per chosen expert cost 1.27x FP's latency at batch 64)."""
+        (one pass per chosen expert costs a Python round trip per expert)."""
         if self.num_experts == 1 or len(expert_index) == 1:
             return super().forward_routed(x, t, cond, expert_index)
         k, batch = self.num_experts, len(x)
