@@ -17,10 +17,8 @@ replan timer, phase hysteresis or back-off counter the policy cannot see):
    tangent route around the boxes to the park point ``PARK_BEHIND`` behind the box.
 
 A push ends ``GOAL_TOLERANCE`` from the goal, or within ``FINISH_RADIUS`` once the rod leaves
-the cone. Measured on 100 Pushing seeds (4 modes), against ``BoxPusher`` in brackets: 100%
-success (100%), 0.01 re-approaches per episode (0.81; 64% of episodes had one), mean change
-of the action direction 6.3 deg per step (13.9), 1.9% of steps turning > 45 deg (7.3%), box
-paths 8.9% longer than straight (10.1%), 262 steps per episode (196), at most 325 (240).
+the cone. Against ``BoxPusher`` it re-approaches a box far less often and turns its action
+direction less per step (docs/results/pushing.md).
 
 ``BoxPusher`` (Sorting) plans the box path with A* on a 1 cm grid (shortcut by line of sight)
 and keeps it while the box follows it; the rod approaches on A* routes replanned every
@@ -32,7 +30,6 @@ rod stops) and backs off. A push still unfinished after ``MAX_PUSH_STEPS`` is gi
 
 The task experts choose the order (and targets) from the mode; after the planned pushes a
 final pass re-pushes any box that drifted more than ``RECHECK`` from its goal.
-Measured facts behind these numbers: ``shared/notes/pushing-facts.md``.
 """
 
 from __future__ import annotations
@@ -103,12 +100,12 @@ CONE_ANGLE, CONE_RANGE = 30.0, 0.09
 FEEDBACK_LATERAL_GAIN = 0.8
 #: ``FeedbackPusher``'s push speed, metres per step: a policy executing 8-step action chunks
 #: corrects the box once per 8 x this of push, so a slower push leaves it more corrections per
-#: centimetre before the box turns away. 0.0035 keeps the longest of 100 episodes at ~330 of
-#: the 400 steps (0.003: 369).
+#: centimetre before the box turns away; fast enough that the longest episodes stay well
+#: inside the step limit.
 FEEDBACK_PUSH_SPEED = 0.0035
 #: ``FeedbackPusher`` ends a push this close to the goal once the rod leaves the push cone (the
-#: box -> goal direction swings fast near the goal; every re-approach of the first version was
-#: 1.7-3.0 cm from the goal). Equal to ``RECHECK``, so the final pass leaves such boxes alone.
+#: box -> goal direction swings fast near the goal, where re-approaches happened). Equal to
+#: ``RECHECK``, so the final pass leaves such boxes alone.
 FINISH_RADIUS = 0.03
 #: ``FeedbackPusher`` leaves a box's clearance circle radially while it is deeper inside it
 #: than this (metres) and not pushing.
