@@ -189,7 +189,7 @@ def write_plots(
         )
     if names:
         paths["modes"] = plot_mode_histograms(
-            {POLICY_LABELS.get(k, k): r.mode_counts for k, r in results.items()},
+            {_label(k): r.mode_counts for k, r in results.items()},
             names,
             out / "modes.png",
             f"{env_id}: modes of successful rollouts",
