@@ -19,7 +19,7 @@ def record(benchmark, key: str) -> None:
 
 
 def ratio(name: str, numerator: str, denominator: str, target: float | None = None) -> None:
-    """Print ``numerator / denominator`` (of recorded medians) at the end of the session."""
+    """Print ``numerator / denominator`` (of recorded medians) at the end of the test run."""
     _RATIOS.append((name, numerator, denominator, target))
 
 
