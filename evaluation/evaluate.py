@@ -183,6 +183,24 @@ def _check_dims(policy: Any, env: gym.vector.VectorEnv, env_id: str) -> None:
             f"{env_id} has obs_dim={obs_space.shape[0]}, action_dim={act_space.shape[0]}: was the "
             "checkpoint trained on another env?"
         )
+    trained = getattr(policy, "trained_on", None) or {}
+    if "action_low" in trained:
+        # Equal sizes can still mean other actions (vfp/Kitchen-v0's joint velocities and
+        # v1's joint positions are both 9-D): the space the policy's actions were recorded in.
+        low, high = (np.asarray(trained[k], np.float32) for k in ("action_low", "action_high"))
+        if low.shape != act_space.shape or not (
+            np.array_equal(low, act_space.low.astype(np.float32))
+            and np.array_equal(high, act_space.high.astype(np.float32))
+        ):
+            kwargs = trained.get("env_kwargs")
+            source = f"{trained.get('env_id')}{f' {kwargs}' if kwargs else ''}"
+            raise ValueError(
+                f"the policy was trained on {source} (dataset "
+                f"{trained.get('dataset_id')!r}), whose actions span low={low.tolist()}, "
+                f"high={high.tolist()}, but {env_id} has the action space {act_space}: its "
+                "actions mean something else - was the checkpoint trained on another env "
+                "(or another action_type)?"
+            )
 
 
 def measure_latency(policy: Any, obs: np.ndarray, warmup: int = 10, repeats: int = 100):

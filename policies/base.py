@@ -358,6 +358,10 @@ class Policy(nn.Module, abc.ABC):
 
     name: ClassVar[str]
     config_class: ClassVar[type[PolicyConfig]]
+    #: What the policy was trained on, kept in ``config.json`` as ``"trained_on"`` (set by
+    #: ``train_policy``: ``dataset_id``, ``env_id``, ``env_kwargs``, ``action_low`` /
+    #: ``action_high`` of the dataset's action space); None when unknown.
+    trained_on: dict[str, Any] | None = None
 
     def __init_subclass__(cls, **kwargs: Any) -> None:
         super().__init_subclass__(**kwargs)
@@ -494,6 +498,8 @@ class Policy(nn.Module, abc.ABC):
             "config_version": self.config.VERSION,
             **self.config.to_dict(),
         }
+        if self.trained_on is not None:
+            config["trained_on"] = self.trained_on
         (directory / CONFIG_NAME).write_text(json.dumps(config, indent=2) + "\n")
         save_file(cpu_state_dict(self), directory / WEIGHTS_NAME, metadata={"type": self.name})
 
@@ -512,6 +518,7 @@ class Policy(nn.Module, abc.ABC):
         """Load a checkpoint directory; on ``Policy`` itself, whatever kind it holds."""
         path = Path(path)
         policy_cls, fields, version = _read_config(path)
+        trained_on = fields.pop("trained_on", None)
         kind = policy_cls.name
         if cls is not Policy and not issubclass(policy_cls, cls):
             raise ValueError(
@@ -531,6 +538,7 @@ class Policy(nn.Module, abc.ABC):
             state = policy_cls.upgrade_state(dict(state), version)
         _check_state(policy.state_dict(), state, path)
         policy.load_state_dict(state)
+        policy.trained_on = trained_on
         return policy.eval()
 
 

@@ -82,6 +82,23 @@ def dataset_env_id(dataset_id: str) -> str | None:
     return None if spec is None else spec.id
 
 
+def _trained_on(dataset_id: str) -> dict[str, Any]:
+    """What a policy trained on ``dataset_id`` records: the dataset, its env and action space."""
+    import minari
+    from gymnasium import spaces
+
+    data = minari.load_dataset(dataset_id)
+    spec, space = data.env_spec, data.action_space
+    record: dict[str, Any] = {
+        "dataset_id": dataset_id,
+        "env_id": None if spec is None else spec.id,
+        "env_kwargs": {} if spec is None else dict(spec.kwargs),
+    }
+    if isinstance(space, spaces.Box):
+        record["action_low"], record["action_high"] = space.low.tolist(), space.high.tolist()
+    return record
+
+
 def train_policy(
     name: str,
     dataset_id: str,
@@ -129,6 +146,7 @@ def train_policy(
         name, obs_dim=dataset.obs_dim, action_dim=dataset.action_dim, stats=dataset.stats,
         preset=preset, **overrides,
     )  # fmt: skip
+    policy.trained_on = _trained_on(dataset_id)  # the EMA copy, saved, inherits it
     train_cfg = TrainConfig(
         steps=steps if steps is not None else proto.steps_for(name),
         batch_size=batch_size if batch_size is not None else proto.batch_size,

@@ -1,4 +1,5 @@
-"""vfp/Kitchen-v0 (wrapped FrankaKitchen-v1), its scripted expert, and Kitchen-layout data."""
+"""vfp/Kitchen-v0 and -v1 (wrapped FrankaKitchen-v1), the scripted expert in both action modes,
+DART recording, and Kitchen-layout data."""
 
 from __future__ import annotations
 
@@ -7,8 +8,8 @@ import numpy as np
 import pytest
 
 import demos
-from demos.experts.kitchen import KitchenExpert
-from vfp_envs.kitchen import TASKS
+from demos.experts.kitchen import KitchenExpert, KitchenV1Expert
+from vfp_envs.kitchen import DART_NOISE, JOINT_LIMITS, TASKS
 
 
 @pytest.fixture(scope="module")
@@ -76,7 +77,7 @@ def test_expert_modes_and_random_orders():
         assert expert.order[0] == 4 and len(set(expert.order)) == 4
         orders.add(expert.order)
     assert len(orders) > 1
-    with pytest.raises(ValueError, match="expected an int in 0..6"):
+    with pytest.raises(ValueError, match="mode 7 is not valid.*valid modes are 0=microwave"):
         expert.reset(obs, np.random.default_rng(0), mode=7)
 
 
@@ -165,3 +166,179 @@ def test_demos_video_cli(tmp_path, capsys):
     assert (tmp_path / "k.mp4").stat().st_size > 500
     assert main(["demos", "video", "vfp/Kitchen-v0", "--mode", "9"]) == 2
     assert "valid modes are 0=microwave" in capsys.readouterr().err
+
+
+# --- vfp/Kitchen-v1: joint-position actions, DART recording ---------------------------------
+
+
+def test_v1_acts_in_joint_positions_bounded_by_the_servo_limits():
+    env = gym.make("vfp/Kitchen-v1")
+    u = env.unwrapped
+    assert u.action_type == "joint_position" and env.spec.max_episode_steps == 650
+    np.testing.assert_array_equal(env.action_space.low, JOINT_LIMITS[:, 0].astype(np.float32))
+    np.testing.assert_array_equal(env.action_space.high, JOINT_LIMITS[:, 1].astype(np.float32))
+    # the limits are the wrapped env's: its clip of the control, and the actuators' ctrlrange
+    wrapped = np.stack(
+        [
+            np.maximum(u._robot.robot_pos_bound[:9, 0], u.model.actuator_ctrlrange[:, 0]),
+            np.minimum(u._robot.robot_pos_bound[:9, 1], u.model.actuator_ctrlrange[:, 1]),
+        ],
+        axis=1,
+    )
+    np.testing.assert_array_equal(JOINT_LIMITS, wrapped)
+    assert gym.make("vfp/Kitchen-v0").unwrapped.action_type == "joint_velocity"
+    env.close()
+
+
+def test_joint_position_target_is_the_setpoint_and_the_arm_moves_to_it():
+    env = gym.make("vfp/Kitchen-v1")
+    obs, _ = env.reset(seed=0)
+    u = env.unwrapped
+    target = obs[:9].astype(np.float64)
+    target[0] += 0.05  # within one step's reach: the servo setpoint is the target itself
+    target[7:] = (0.04, 0.0)  # one finger open, one closed
+    env.step(target.astype(np.float32))
+    np.testing.assert_allclose(u.data.ctrl[:9], target.astype(np.float32), atol=1e-6)
+    target[0] += 0.5  # beyond one step: the setpoint moves 0.16 rad towards it per step
+    errors = []
+    for _ in range(16):
+        obs, *_ = env.step(target.astype(np.float32))
+        errors.append(abs(target[0] - obs[0]))
+    assert u.data.ctrl[0] == pytest.approx(target[0], abs=1e-6)
+    assert all(b < a for a, b in zip(errors[:8], errors[1:9], strict=True))  # closing in
+    assert max(errors[-3:]) < 0.005  # arrived and holding
+    np.testing.assert_allclose(obs[1:7], target[1:7], atol=0.04)  # the others held (sagging)
+    env.close()
+
+
+def test_out_of_range_targets_act_as_the_joint_limits():
+    a, b = gym.make("vfp/Kitchen-v1"), gym.make("vfp/Kitchen-v1")
+    a.reset(seed=1)
+    b.reset(seed=1)
+    at_limits = np.where(np.arange(9) % 2, JOINT_LIMITS[:, 1], JOINT_LIMITS[:, 0])
+    beyond = at_limits + np.where(np.arange(9) % 2, 3.0, -3.0)
+    assert not a.action_space.contains(beyond.astype(np.float32))
+    for _ in range(4):
+        oa, *_ = a.step(at_limits.astype(np.float32))
+        ob, *_ = b.step(beyond.astype(np.float32))
+        np.testing.assert_allclose(oa, ob, atol=1e-6)  # the float32 limits round inwards
+        ctrl = b.unwrapped.data.ctrl[:9]
+        assert np.all(ctrl >= JOINT_LIMITS[:, 0] - 1e-9) and np.all(ctrl <= JOINT_LIMITS[:, 1])
+    a.close()
+    b.close()
+
+
+def test_unknown_action_type_lists_the_valid_ones():
+    with pytest.raises(ValueError, match="action_type='torque'.*'joint_velocity', 'joint_posi"):
+        gym.make("vfp/Kitchen-v1", action_type="torque")
+    with pytest.raises(ValueError, match="action_type='cartesian'.*'joint_velocity'"):
+        KitchenExpert(action_type="cartesian")
+    with pytest.raises(ValueError, match=r"action_noise=0.5 must be in \[0, 0.16\] rad"):
+        gym.make("vfp/Kitchen-v1", action_noise=0.5)
+
+
+def test_v1_check_env_with_dart_recording_on():
+    from gymnasium.utils.env_checker import check_env
+
+    spec = gym.spec("vfp/Kitchen-v1")
+    env = gym.make("vfp/Kitchen-v1", **{**spec.kwargs, "action_noise": DART_NOISE})
+    check_env(env.unwrapped, skip_render_check=True)
+    env.close()
+
+
+@pytest.mark.parametrize(
+    ("env_id", "kwargs", "seed"),
+    [
+        ("vfp/Kitchen-v0", {}, 3),
+        ("vfp/Kitchen-v1", {}, 3),
+        ("vfp/Kitchen-v1", {"action_noise": DART_NOISE}, 5),
+    ],
+)
+def test_expert_completes_four_tasks_in_each_action_mode(env_id, kwargs, seed):
+    env = gym.make(env_id, **kwargs)
+    expert = demos.make_expert(env_id, kwargs)
+    ep = demos.run_expert_episode(env, expert, seed)
+    assert ep.success and ep.rewards.sum() == 4.0 and len(ep) < 650
+    assert all(env.action_space.contains(a) for a in ep.actions)
+    env.close()
+
+
+def test_expert_position_targets_are_its_velocity_commands_as_setpoints():
+    env = gym.make("vfp/Kitchen-v0")
+    obs, _ = env.reset(seed=2)
+    vel, pos = KitchenExpert(order=["microwave"]), KitchenV1Expert(order=["microwave"])
+    assert pos.env_id == "vfp/Kitchen-v1" and pos.action_type == "joint_position"
+    vel.reset(obs, np.random.default_rng(0))
+    pos.reset(obs, np.random.default_rng(0))
+    for _ in range(30):
+        a, target = vel.act(obs), pos.act(obs)
+        expected = np.clip(obs[:7] + 0.16 * a[:7], JOINT_LIMITS[:7, 0], JOINT_LIMITS[:7, 1])
+        np.testing.assert_allclose(target[:7], expected, atol=1e-6)
+        np.testing.assert_allclose(target[7:], np.where(a[7:] > 0, 0.04, 0.0), atol=1e-8)
+        obs, *_ = env.step(a)
+    env.close()
+
+
+def _light_switch_demo(env_id, **kwargs):
+    env = gym.make(env_id, tasks=["light switch"], **kwargs)
+    expert = demos.make_expert(env_id, kwargs)
+    return demos.run_expert_episode(env, expert, seed=4, mode=2), expert
+
+
+def test_dart_recording_stores_the_experts_clean_actions():
+    ep, _ = _light_switch_demo("vfp/Kitchen-v1", action_noise=DART_NOISE)
+    clean, _ = _light_switch_demo("vfp/Kitchen-v1")
+    assert ep.success and clean.success
+    n = min(len(ep), len(clean))
+    assert np.abs(ep.observations[1:n, :7] - clean.observations[1:n, :7]).max() > 0.005
+    replay = KitchenV1Expert()  # the recorded actions are what the expert asked for
+    replay.reset(ep.observations[0], np.random.default_rng(4), mode=2)
+    for t in range(len(ep)):
+        np.testing.assert_array_equal(replay.act(ep.observations[t]), ep.actions[t])
+
+
+def test_v1_dataset_records_its_action_type_and_rebuilds_the_env():
+    import minari
+
+    dataset_id = demos.default_dataset_id("vfp/Kitchen-v1")
+    assert dataset_id == "vfp/kitchen/scripted-v1"
+    assert demos.default_dataset_id("vfp/Kitchen-v0") == "vfp/kitchen/scripted-v0"
+    env_kwargs = {"tasks": ["light switch"]}
+    demos.generate_dataset("vfp/Kitchen-v1", 1, mode=2, env_kwargs=env_kwargs, progress=False)
+    data = minari.load_dataset(dataset_id)
+    assert data.env_spec.id == "vfp/Kitchen-v1"
+    assert data.env_spec.kwargs["action_type"] == "joint_position"
+    assert data.env_spec.kwargs["action_noise"] == DART_NOISE
+    env = data.recover_environment()
+    assert env.unwrapped.action_type == "joint_position"
+    assert env.action_space == gym.make("vfp/Kitchen-v1").action_space == data.action_space
+    env.close()
+    velocity = gym.make("vfp/Kitchen-v1", action_type="joint_velocity")
+    assert velocity.spec.kwargs["action_type"] == "joint_velocity"
+    assert type(demos.make_expert("vfp/Kitchen-v1", velocity.spec.kwargs)) is KitchenV1Expert
+    assert demos.make_expert("vfp/Kitchen-v1", velocity.spec.kwargs).action_type == (
+        "joint_velocity"
+    )
+
+
+def test_a_policy_trained_on_one_action_type_is_refused_on_the_other(tmp_path):
+    import json
+
+    from evaluation import evaluate
+    from policies import load_policy, train_policy
+
+    tiny = {"mlp_width": 16, "mlp_depth": 1}
+    light = {"tasks": ["light switch"]}
+    for version, other in (("v0", "v1"), ("v1", "v0")):
+        dataset_id = f"test/kitchen-light/scripted-{version}"
+        demos.generate_dataset(
+            f"vfp/Kitchen-{version}", 1, mode=2, dataset_id=dataset_id, env_kwargs=light,
+            progress=False,
+        )  # fmt: skip
+        out = tmp_path / version
+        train_policy("dp", dataset_id, out, steps=1, overrides=tiny, progress=False)
+        record = json.loads((out / "config.json").read_text())["trained_on"]
+        assert record["env_id"] == f"vfp/Kitchen-{version}" and record["dataset_id"] == dataset_id
+        assert load_policy(out).trained_on == record
+        with pytest.raises(ValueError, match=f"trained on vfp/Kitchen-{version}.*another env"):
+            evaluate(out, f"vfp/Kitchen-{other}", n_episodes=1, env_kwargs=light, progress=False)

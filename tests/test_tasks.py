@@ -22,7 +22,7 @@ def test_every_task_declares_its_modes_expert_and_defaults(env_id):
     task = vfp_envs.task_of(env)
     assert task.num_modes == expert.num_modes == len(task.mode_names) >= 2
     env.close()
-    assert demos.default_dataset_id(env_id).endswith("/scripted-v0")
+    assert demos.default_dataset_id(env_id).endswith(f"/scripted-v{env_id.rpartition('-v')[2]}")
 
 
 def test_task_defaults_are_read_from_the_task():

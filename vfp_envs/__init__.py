@@ -55,6 +55,7 @@ register_task("vfp/Avoiding-v0", "vfp_envs.avoiding:AvoidingEnv", max_episode_st
 register_task("vfp/Pushing-v0", "vfp_envs.pushing:PushingEnv", max_episode_steps=420)
 register_task("vfp/Sorting-v0", "vfp_envs.sorting:SortingEnv")
 register_task("vfp/Kitchen-v0", "vfp_envs.kitchen:KitchenEnv", max_episode_steps=650)
+register_task("vfp/Kitchen-v1", "vfp_envs.kitchen:KitchenV1Env", max_episode_steps=650)
 register_task("vfp/CupsNesting-v0", "vfp_envs.cups:CupsNestingEnv", max_episode_steps=500)
 register_task("vfp/TubesPlacement-v0", "vfp_envs.tubes:TubesPlacementEnv", max_episode_steps=900)
 

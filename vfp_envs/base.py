@@ -119,7 +119,51 @@ _BADQACC = int(mujoco.mjtWarning.mjWARN_BADQACC)
 _VIEWS = ("_qpos", "_ctrl", "_warnings")
 
 
-class MujocoTaskEnv(MultiModalTask, gym.Env):
+class ActionNoise:
+    """DART perturbations (for recording demonstrations) of an env's executed actions: the env
+    calls :meth:`_setup_noise` in its constructor, :meth:`_reset_noise` on reset and
+    :meth:`_perturb` on the action it executes (needs ``_validate_action`` and ``np_random``)."""
+
+    #: Action entries the perturbation moves (the position deltas; not e.g. a grip command).
+    noise_axes: tuple[int, ...] = ()
+    #: Unit of ``action_noise`` in error messages (the perturbed action entries' unit).
+    noise_unit: str = "metres"
+
+    def _setup_noise(self, action_noise: Any, noise_hold: Any, max_noise: float) -> None:
+        """Validate and keep ``action_noise`` (std per axis, in ``[0, max_noise]``) and
+        ``noise_hold`` (steps a draw is held, int >= 1); see :meth:`_perturb`."""
+        if isinstance(action_noise, bool) or not isinstance(action_noise, numbers.Real):
+            raise ValueError(f"action_noise={action_noise!r} must be a number in [0, {max_noise}]")
+        if not (np.isfinite(action_noise) and 0.0 <= action_noise <= max_noise):
+            raise ValueError(
+                f"action_noise={action_noise!r} must be in [0, {max_noise}] {self.noise_unit}"
+            )
+        if isinstance(noise_hold, bool) or not isinstance(noise_hold, int) or noise_hold < 1:
+            raise ValueError(f"noise_hold={noise_hold!r} must be an int >= 1")
+        self.action_noise, self.noise_hold = float(action_noise), noise_hold
+        self._reset_noise()
+
+    def _reset_noise(self) -> None:
+        """Forget the held perturbation: the next :meth:`_perturb` draws a new one."""
+        self._noise, self._noise_age = np.zeros(len(self.noise_axes)), self.noise_hold
+
+    def _perturb(self, action: Any) -> Any:
+        """``action`` plus the DART perturbation (Laskey et al. 2017) on ``noise_axes``: a normal
+        draw of std ``action_noise`` per axis from ``np_random``, redrawn every ``noise_hold``
+        steps; ``action`` itself when ``action_noise`` is 0. A bad action raises ``ValueError``
+        before any noise is drawn or state changes."""
+        if self.action_noise <= 0:
+            return action
+        values = np.asarray(self._validate_action(action), dtype=np.float64)
+        if self._noise_age >= self.noise_hold:
+            self._noise = self.np_random.normal(0.0, self.action_noise, len(self.noise_axes))
+            self._noise_age = 0
+        self._noise_age += 1
+        values[list(self.noise_axes)] += self._noise
+        return values
+
+
+class MujocoTaskEnv(ActionNoise, MultiModalTask, gym.Env):
     """Base class of the suite's MuJoCo tasks: model, stepping, validation and rendering.
 
     Subclasses build the observation, success and mode logic; this class owns the simulator.
@@ -166,41 +210,6 @@ class MujocoTaskEnv(MultiModalTask, gym.Env):
     def _validate_action(self, action: Any) -> list[float]:
         """:func:`validated_action` against this env's action space."""
         return validated_action(action, self.action_space, type(self).__name__)
-
-    # -- DART perturbations (for recording demonstrations) ----------------------------------
-    #: Action entries the perturbation moves (the position deltas; not e.g. a grip command).
-    noise_axes: tuple[int, ...] = ()
-
-    def _setup_noise(self, action_noise: Any, noise_hold: Any, max_noise: float) -> None:
-        """Validate and keep ``action_noise`` (std per axis, in ``[0, max_noise]``) and
-        ``noise_hold`` (steps a draw is held, int >= 1); see :meth:`_perturb`."""
-        if isinstance(action_noise, bool) or not isinstance(action_noise, numbers.Real):
-            raise ValueError(f"action_noise={action_noise!r} must be a number in [0, {max_noise}]")
-        if not (np.isfinite(action_noise) and 0.0 <= action_noise <= max_noise):
-            raise ValueError(f"action_noise={action_noise!r} must be in [0, {max_noise}] metres")
-        if isinstance(noise_hold, bool) or not isinstance(noise_hold, int) or noise_hold < 1:
-            raise ValueError(f"noise_hold={noise_hold!r} must be an int >= 1")
-        self.action_noise, self.noise_hold = float(action_noise), noise_hold
-        self._reset_noise()
-
-    def _reset_noise(self) -> None:
-        """Forget the held perturbation: the next :meth:`_perturb` draws a new one."""
-        self._noise, self._noise_age = np.zeros(len(self.noise_axes)), self.noise_hold
-
-    def _perturb(self, action: Any) -> Any:
-        """``action`` plus the DART perturbation (Laskey et al. 2017) on ``noise_axes``: a normal
-        draw of std ``action_noise`` per axis from ``np_random``, redrawn every ``noise_hold``
-        steps; ``action`` itself when ``action_noise`` is 0. A bad action raises ``ValueError``
-        before any noise is drawn or state changes."""
-        if self.action_noise <= 0:
-            return action
-        values = np.asarray(self._validate_action(action), dtype=np.float64)
-        if self._noise_age >= self.noise_hold:
-            self._noise = self.np_random.normal(0.0, self.action_noise, len(self.noise_axes))
-            self._noise_age = 0
-        self._noise_age += 1
-        values[list(self.noise_axes)] += self._noise
-        return values
 
     # -- simulation -------------------------------------------------------------------------
     def _simulate(self) -> None:

@@ -1,5 +1,6 @@
-"""``vfp/Kitchen-v0``: Franka Kitchen (Gymnasium-Robotics ``FrankaKitchen-v1``), seven tasks,
-modes = which task is done first."""
+"""``vfp/Kitchen-v0`` / ``vfp/Kitchen-v1``: Franka Kitchen (Gymnasium-Robotics
+``FrankaKitchen-v1``), seven tasks, modes = which task is done first; v0 acts in joint
+velocities, v1 in absolute joint positions."""
 
 from __future__ import annotations
 
@@ -11,7 +12,7 @@ import mujoco
 import numpy as np
 from gymnasium import spaces
 
-from vfp_envs.base import check_render_mode, validated_action
+from vfp_envs.base import ActionNoise, check_render_mode, validated_action
 from vfp_envs.task import MultiModalTask, TaskSpec
 
 #: The seven tasks, in the fixed order that defines task (and mode) indices.
@@ -36,6 +37,35 @@ KETTLE_XY_QPOS = (23, 24)
 
 OBS_DIM = 59
 ACTION_DIM = 9
+#: The action modes (``action_type``): normalised joint velocities (the wrapped env's action)
+#: or absolute joint positions.
+ACTION_TYPES = ("joint_velocity", "joint_position")
+#: Setpoint limits of the nine position servos (arm joints 1-7 in rad, fingers in m): the
+#: tighter of the wrapped env's ``franka_config.xml`` ``pos_bound`` (it clips its control to
+#: them) and the actuators' ``ctrlrange`` (MuJoCo clamps to it); the ``joint_position`` action
+#: space. A setpoint may lie past a joint's travel (joint 2's ends at -1.763 rad, and the start
+#: posture is beyond it, at -1.768): it presses the joint against its limit, as holding a
+#: joint there against gravity needs.
+JOINT_LIMITS = np.array(
+    [
+        [-2.9, 2.9],
+        [-1.8, 1.8],
+        [-2.9, 2.9],
+        [-3.1, 0.0],
+        [-2.9, 2.9],
+        [0.0, 2.1817],
+        [-2.9, 2.9],
+        [0.0, 0.04],
+        [0.0, 0.04],
+    ]
+)
+#: Largest setpoint change of one step (rad): the wrapped env's ``clip(2 a) * dt``, dt = 0.08 s.
+MAX_JOINT_STEP = 0.16
+#: Largest ``action_noise`` per action type (a perturbation of one full step's reach).
+MAX_NOISE = {"joint_velocity": 1.0, "joint_position": MAX_JOINT_STEP}
+#: ``vfp/Kitchen-v1``'s demo recording: DART noise std on the arm targets (rad; 0.075 in the
+#: joint-velocity action's unit).
+DART_NOISE = 0.012
 
 
 def _wrapped_class():
@@ -54,7 +84,7 @@ def kitchen_model_path() -> Path:
     return (path / "kitchen_env_model.xml").resolve()
 
 
-class KitchenEnv(MultiModalTask, gym.Env):
+class KitchenEnv(ActionNoise, MultiModalTask, gym.Env):
     """Franka Kitchen with seven tasks; the behaviour mode is the task done first.
 
     ## Description
@@ -67,17 +97,37 @@ class KitchenEnv(MultiModalTask, gym.Env):
     completed task stays counted even if it is undone later.
 
     ## Action space
-    `Box(-1, 1, (9,), float32)`, as the wrapped env: joint-velocity commands. The simulator's
-    position actuators get ``ctrl = observed qpos + 2 * a * dt`` (dt = 0.08 s), so one step
-    moves an arm joint by at most 0.16 rad.
+    Nine entries in one of two modes, ``action_type``:
+
+    ``"joint_velocity"`` (v0's default): `Box(-1, 1, (9,), float32)`, the wrapped env's own
+    joint-velocity commands. The simulator's position servos get
+    ``ctrl = observed qpos + 2 * a * dt`` (dt = 0.08 s), so one step moves an arm joint's
+    setpoint by at most 0.16 rad.
 
     | index | action                               | range   |
     |-------|--------------------------------------|---------|
     | 0-6   | arm joints 1-7 velocity              | [-1, 1] |
     | 7, 8  | finger joints (+1 opens, -1 closes)  | [-1, 1] |
 
-    Values outside the range are clipped. A wrong shape or a NaN/inf raises ``ValueError`` and
-    leaves the simulator untouched.
+    ``"joint_position"`` (v1's default): `Box(low, high, (9,), float32)` with the servos'
+    setpoint limits :data:`JOINT_LIMITS` as bounds: the absolute position every joint's servo
+    is to hold. Each step the target goes to the wrapped env as the velocity command
+    ``(target - observed qpos) / (2 dt)``, so the setpoint *is* the target when that lies
+    within 0.16 rad of the observed position, and moves 0.16 rad towards it otherwise (the
+    wrapped env's top speed); the damped joint follows over a few steps. Where gravity loads a
+    joint it settles short of its setpoint by the servo's steady-state error
+    (``qfrc_bias / kp``); a target may include it. The fingers take targets too (not ``±1``):
+    every entry is then a servo setpoint, the action a posture that does not depend on the
+    observation; the expert's open / closed hand are 0.04 / 0, exactly what ``+1`` / ``-1``
+    command in the velocity mode.
+
+    | index | action                                 | range                    |
+    |-------|----------------------------------------|--------------------------|
+    | 0-6   | arm joints 1-7 target position (rad)   | ``JOINT_LIMITS[:7]``     |
+    | 7, 8  | finger joints target position (m)      | [0, 0.04] (0.04 = open)  |
+
+    Values outside the range are clipped (joint-position targets to the joint limits). A
+    wrong shape or a NaN/inf raises ``ValueError`` and leaves the simulator untouched.
 
     ## Observation space
     `Box(-inf, inf, (59,), float32)`: the wrapped env's ``observation`` entry (noisy:
@@ -118,6 +168,15 @@ class KitchenEnv(MultiModalTask, gym.Env):
     ## Arguments
     - ``tasks``: the tasks that count (a subset of the seven names; default all seven). An
       unknown name raises ``ValueError`` listing the seven.
+    - ``action_type``: ``"joint_velocity"`` (default of ``vfp/Kitchen-v0``) or
+      ``"joint_position"`` (default of ``vfp/Kitchen-v1``); see Action space. Anything else
+      raises ``ValueError`` listing both.
+    - ``action_noise``, ``noise_hold``: DART perturbations, for recording demonstrations
+      (Laskey et al. 2017): a normal draw of std ``action_noise`` per arm entry (0-6, in the
+      action's unit: normalised velocity up to 1, or rad of target up to 0.16) from
+      ``np_random``, redrawn every ``noise_hold`` steps (default 1) and added to the *executed*
+      action before clipping; the fingers are not perturbed. Default 0: none. ``step`` is given,
+      and datasets record, the clean action.
     - ``render_mode``: ``None`` or ``"rgb_array"`` (the wrapped env's camera, headless with
       ``MUJOCO_GL=egl``; the GL context is created on the first ``render()``).
     - ``width``, ``height``: frame size in pixels (default 480 x 480).
@@ -129,7 +188,12 @@ class KitchenEnv(MultiModalTask, gym.Env):
     the wrapped env's fixed initial state.
 
     ## Version history
-    - v0: initial release.
+    - v0: initial release (joint-velocity actions).
+    - v1: joint-position actions by default (``action_type="joint_position"``: absolute
+      targets of the seven arm joints and the two fingers) and DART-recorded demos (its
+      ``TaskSpec.demo_env_kwargs``: ``action_noise`` of :data:`DART_NOISE` rad on the arm
+      targets; datasets ``vfp/kitchen/scripted-v1``). Tasks, observations, rewards, success,
+      modes and the 650-step limit are v0's.
     """
 
     metadata: ClassVar[dict[str, Any]] = {"render_modes": ["rgb_array"], "render_fps": 12}
@@ -141,6 +205,8 @@ class KitchenEnv(MultiModalTask, gym.Env):
     #: completed a task, not only successful ones (a first task is a choice made either way).
     modes_need_success = False
     task_spec = TaskSpec(expert="demos.experts.kitchen:KitchenExpert", dataset_name="kitchen")
+    #: DART perturbs the arm entries only.
+    noise_axes = tuple(range(7))
 
     def __init__(
         self,
@@ -148,7 +214,18 @@ class KitchenEnv(MultiModalTask, gym.Env):
         render_mode: str | None = None,
         width: int = 480,
         height: int = 480,
+        action_type: str = "joint_velocity",
+        action_noise: float = 0.0,
+        noise_hold: int = 1,
     ) -> None:
+        if action_type not in ACTION_TYPES:
+            raise ValueError(
+                f"action_type={action_type!r} is not a Kitchen action mode; expected one of "
+                f"{list(ACTION_TYPES)}"
+            )
+        self.action_type = action_type
+        self.noise_unit = "rad" if action_type == "joint_position" else "(normalised velocity)"
+        self._setup_noise(action_noise, noise_hold, MAX_NOISE[action_type])
         tasks = (tasks,) if isinstance(tasks, str) else tuple(tasks)
         unknown = [t for t in tasks if t not in TASKS]
         if unknown or not tasks or len(set(tasks)) != len(tasks):
@@ -166,7 +243,13 @@ class KitchenEnv(MultiModalTask, gym.Env):
         self._init_qpos = np.array(self._robot.init_qpos, dtype=np.float64)
         self.dt = float(self._robot.dt)
         self.observation_space = spaces.Box(-np.inf, np.inf, shape=(OBS_DIM,), dtype=np.float32)
-        self.action_space = spaces.Box(-1.0, 1.0, shape=(ACTION_DIM,), dtype=np.float32)
+        if action_type == "joint_velocity":
+            self.action_space = spaces.Box(-1.0, 1.0, shape=(ACTION_DIM,), dtype=np.float32)
+        else:
+            low, high = JOINT_LIMITS.T.astype(np.float32)
+            self.action_space = spaces.Box(low, high, dtype=np.float32)
+        # The wrapped env's command scale: ctrl = observed qpos + clip(a, -1, 1) * reach.
+        self._reach = np.asarray(self._robot.act_rng, dtype=np.float64) * self.dt
         self._order: list[int] = []
 
     @property
@@ -199,11 +282,16 @@ class KitchenEnv(MultiModalTask, gym.Env):
         # so one seed fixes the whole episode and seedless resets continue deterministically.
         obs, _ = self._kitchen.reset(seed=int(self.np_random.integers(2**31 - 1)))
         self._order = []
+        self._reset_noise()
         return obs["observation"].astype(np.float32), self._get_info()
 
     def step(self, action: Any) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
-        action = self._validate_action(action)
-        obs, _, _, _, info = self._kitchen.step(np.clip(action, -1.0, 1.0))
+        action = self._perturb(self._validate_action(action))
+        if self.action_type == "joint_velocity":
+            command = np.clip(action, -1.0, 1.0)
+        else:
+            command = self._velocity_command(action)
+        obs, _, _, _, info = self._kitchen.step(command)
         new = sorted(TASKS.index(t) for t in info["step_task_completions"])
         self._order.extend(i for i in new if i not in self._order)
         info = self._get_info()
@@ -241,6 +329,12 @@ class KitchenEnv(MultiModalTask, gym.Env):
     def _validate_action(self, action: Any) -> list[float]:
         """``action`` as 9 floats, or ``ValueError`` before the simulator is touched."""
         return validated_action(action, self.action_space, "KitchenEnv")
+
+    def _velocity_command(self, target: Any) -> np.ndarray:
+        """The wrapped env's action that sets the servos to ``target`` (clipped to the joint
+        limits), as far as one step reaches from the observed posture it adds commands to."""
+        target = np.clip(target, JOINT_LIMITS[:, 0], JOINT_LIMITS[:, 1])
+        return np.clip((target - self._robot._last_robot_qpos) / self._reach, -1.0, 1.0)
 
     def _get_info(self) -> dict[str, Any]:
         order = tuple(self._order)
@@ -283,6 +377,30 @@ class KitchenEnv(MultiModalTask, gym.Env):
         self._kitchen.episode_task_completions[:] = sim["episode_task_completions"]
 
 
+class KitchenV1Env(KitchenEnv):
+    """``vfp/Kitchen-v1``: :class:`KitchenEnv` acting in absolute joint positions by default
+    (``action_type="joint_position"``), its demos recorded with DART noise on the arm targets
+    (see :class:`KitchenEnv`, Version history)."""
+
+    task_spec = TaskSpec(
+        expert="demos.experts.kitchen:KitchenV1Expert",
+        dataset_name="kitchen",
+        demo_env_kwargs={"action_type": "joint_position", "action_noise": DART_NOISE},
+    )
+
+    def __init__(
+        self,
+        tasks: tuple[str, ...] | list[str] = TASKS,
+        render_mode: str | None = None,
+        width: int = 480,
+        height: int = 480,
+        action_type: str = "joint_position",
+        action_noise: float = 0.0,
+        noise_hold: int = 1,
+    ) -> None:
+        super().__init__(tasks, render_mode, width, height, action_type, action_noise, noise_hold)
+
+
 def _physics_state(model: mujoco.MjModel, data: mujoco.MjData) -> np.ndarray:
     spec = mujoco.mjtState.mjSTATE_INTEGRATION
     state = np.empty(mujoco.mj_stateSize(model, spec))
@@ -290,4 +408,13 @@ def _physics_state(model: mujoco.MjModel, data: mujoco.MjData) -> np.ndarray:
     return state
 
 
-__all__ = ["KitchenEnv", "SUCCESS_TASKS", "TASKS", "kitchen_model_path"]
+__all__ = [
+    "ACTION_TYPES",
+    "DART_NOISE",
+    "JOINT_LIMITS",
+    "KitchenEnv",
+    "KitchenV1Env",
+    "SUCCESS_TASKS",
+    "TASKS",
+    "kitchen_model_path",
+]

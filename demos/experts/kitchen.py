@@ -1,5 +1,6 @@
-"""Scripted expert of ``vfp/Kitchen-v0``: Cartesian control of the Franka hand through the arm
-Jacobian, one primitive per task, joint-space transits between tasks."""
+"""Scripted experts of ``vfp/Kitchen-v0`` and ``vfp/Kitchen-v1``: Cartesian control of the
+Franka hand through the arm Jacobian, one primitive per task, joint-space transits between
+tasks; joint-velocity or joint-position actions."""
 
 from __future__ import annotations
 
@@ -10,7 +11,13 @@ import mujoco
 import numpy as np
 
 from demos.experts.base import ScriptedExpert
-from vfp_envs.kitchen import SUCCESS_TASKS, TASKS, kitchen_model_path
+from vfp_envs.kitchen import (
+    ACTION_TYPES,
+    JOINT_LIMITS,
+    SUCCESS_TASKS,
+    TASKS,
+    kitchen_model_path,
+)
 
 # --- controller (see shared/notes/kitchen-facts.md) ---------------------------------------------
 #: Largest joint displacement one action can command: clip(2 a) * dt = 0.16 rad.
@@ -309,15 +316,30 @@ class KitchenExpert(ScriptedExpert):
     arm moves in joint space to the task's pre-grasp posture (inverse kinematics from the start
     posture), which keeps the wrist from winding up. Waypoints: :data:`PRIMITIVES`.
     Demos of one order differ by the env's observation noise and by the pre-grasp jitter.
+
+    ``action_type`` is the env's action mode: ``"joint_velocity"`` (``vfp/Kitchen-v0``), or
+    ``"joint_position"``, where the action is the joint target the expert steers to this step,
+    the servo setpoint its velocity command would produce (``observed q + 0.16 a``, gravity
+    compensation included; clipped to the joint limits) and the fingers' 0.04 (open) / 0
+    (closed): the same control.
     """
 
     env_id = "vfp/Kitchen-v0"
     num_modes = len(TASKS)
 
     def __init__(
-        self, order: Sequence[str | int] | None = None, num_tasks: int = SUCCESS_TASKS
+        self,
+        order: Sequence[str | int] | None = None,
+        num_tasks: int = SUCCESS_TASKS,
+        action_type: str = "joint_velocity",
     ) -> None:
         super().__init__()
+        if action_type not in ACTION_TYPES:
+            raise ValueError(
+                f"action_type={action_type!r} is not a Kitchen action mode; expected one of "
+                f"{list(ACTION_TYPES)}"
+            )
+        self.action_type = action_type
         self.fixed_order = None if order is None else tuple(_task_index(t) for t in order)
         if self.fixed_order is not None and len(set(self.fixed_order)) != len(self.fixed_order):
             raise ValueError(f"order {order!r} repeats a task; expected distinct tasks")
@@ -350,7 +372,13 @@ class KitchenExpert(ScriptedExpert):
     def act(self, obs: np.ndarray) -> np.ndarray:
         self.obs = np.asarray(obs, dtype=np.float64)
         self.arm.observe(self.obs)
-        return next(self._script)
+        action = next(self._script)
+        if self.action_type == "joint_velocity":
+            return action
+        target = np.empty(9)
+        target[:7] = self.obs[:7] + STEP_RAD * action[:7]
+        target[7:] = np.where(action[7:] > 0, JOINT_LIMITS[7:, 1], JOINT_LIMITS[7:, 0])
+        return np.clip(target, JOINT_LIMITS[:, 0], JOINT_LIMITS[:, 1]).astype(np.float32)
 
     # -- script -----------------------------------------------------------------------------
     def _run(self) -> Iterator[np.ndarray]:
@@ -496,6 +524,20 @@ class KitchenExpert(ScriptedExpert):
         yield from self._hold(OPEN, 6)
         hand, _ = self.arm.hand()
         yield from self._reach(hand + p["retreat"], R_KETTLE, OPEN, tol=0.02, steps=15)
+
+
+class KitchenV1Expert(KitchenExpert):
+    """:class:`KitchenExpert` for ``vfp/Kitchen-v1``: joint-position actions by default."""
+
+    env_id = "vfp/Kitchen-v1"
+
+    def __init__(
+        self,
+        order: Sequence[str | int] | None = None,
+        num_tasks: int = SUCCESS_TASKS,
+        action_type: str = "joint_position",
+    ) -> None:
+        super().__init__(order, num_tasks, action_type)
 
 
 def _task_index(task: str | int) -> int:

@@ -21,8 +21,9 @@ def _actions(space: gym.spaces.Box) -> np.ndarray:
     return rng.uniform(space.low, space.high, size=(STEPS, *space.shape)).astype(np.float32)
 
 
-#: Envs that wrap another Gymnasium env: their baseline is the wrapped env's own step.
-WRAPPERS = {"vfp/Kitchen-v0"}
+#: Envs that wrap another Gymnasium env: their baseline is the wrapped env's own step
+#: (Kitchen-v0 acts in joint velocities, v1 in joint positions).
+WRAPPERS = {"vfp/Kitchen-v0", "vfp/Kitchen-v1"}
 #: Wrapped-env baselines must keep this fraction of their speed (Kitchen: < 10% overhead).
 WRAPPER_TARGET = 0.9
 #: Both sides of a wrapper comparison reset every this many steps: random actions without
@@ -30,6 +31,28 @@ WRAPPER_TARGET = 0.9
 #: would compare states, not wrappers.
 WRAPPER_EPISODE = 250
 MUJOCO_IDS = [env_id for env_id in vfp_envs.ENV_IDS if env_id not in WRAPPERS]
+
+
+def _env_actions(env_id: str, env: gym.Env) -> np.ndarray:
+    """The env's actions for the step benchmark: random ones, except for Kitchen's joint-position
+    mode, whose random targets would swing the arm through the kitchen (another, contact-heavy
+    state): there the targets that replay the wrapped env's random velocity commands (the
+    setpoints they produce, recorded from a joint-velocity run with the same resets)."""
+    if getattr(env, "action_type", None) != "joint_position":
+        return _actions(env.action_space)
+    from vfp_envs.kitchen import JOINT_LIMITS
+
+    source = gym.make(env_id, action_type="joint_velocity").unwrapped
+    velocities = _actions(source.action_space)
+    targets = np.empty_like(velocities)
+    for i, a in enumerate(velocities):
+        if i % WRAPPER_EPISODE == 0:
+            source.reset(seed=0)
+        setpoint = source._robot._last_robot_qpos + source._reach * a
+        targets[i] = np.clip(setpoint, JOINT_LIMITS[:, 0], JOINT_LIMITS[:, 1])
+        source.step(a)
+    source.close()
+    return targets
 
 
 @pytest.mark.parametrize("env_id", sorted(WRAPPERS))
@@ -76,7 +99,7 @@ def test_raw_mujoco_loop(benchmark, env_id):
 def test_env_step_random_actions(benchmark, env_id):
     """The env's own step (unwrapped) with random actions, resetting on episode end."""
     env = gym.make(env_id).unwrapped
-    actions = _actions(env.action_space)
+    actions = _env_actions(env_id, env)
     env.reset(seed=0)
     episode = WRAPPER_EPISODE if env_id in WRAPPERS else None
 
