@@ -89,7 +89,7 @@ class _FlakyEnv(gym.Env):
 
 def test_env_error_marks_episode_failed_and_is_reported(monkeypatch):
     gym.register("test/Flaky-v0", entry_point=_FlakyEnv, max_episode_steps=10)
-    import evaluation.evaluate as ev
+    from evaluation.evaluate import _ErrorGuard, _rollouts
 
     class ZeroAgent:
         def reset(self, mask=None):
@@ -103,9 +103,9 @@ def test_env_error_marks_episode_failed_and_is_reported(monkeypatch):
         num_envs=2,
         vectorization_mode="sync",
         vector_kwargs={"autoreset_mode": gym.vector.AutoresetMode.DISABLED},
-        wrappers=[ev._ErrorGuard],
+        wrappers=[_ErrorGuard],
     )
-    rollouts = ev._rollouts(env, ZeroAgent(), 4, 0, 1, False, "zero")
+    rollouts = _rollouts(env, ZeroAgent(), 4, 0, 1, False, "zero")
     env.close()
     assert [r["success"] for r in rollouts] == [True, True, False, True]
     assert "simulated MuJoCo instability" in rollouts[2]["error"]
