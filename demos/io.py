@@ -35,5 +35,9 @@ def swap_into_place(new: Path, target: Path) -> Path | None:
         return new
     backup = target.with_name(f".{target.name}.old-{uuid.uuid4().hex[:8]}")
     os.rename(target, backup)
-    os.rename(new, target)
+    try:
+        os.rename(new, target)
+    except BaseException:
+        os.rename(backup, target)  # put the previous version back
+        raise
     return backup

@@ -325,6 +325,7 @@ def generate_dataset(
         {
             "env_id": env_id,
             "seed": seed,
+            "mode": mode,
             "env_kwargs": env_kwargs,
             "kept": summary.kept,
             "dropped": dropped,
@@ -345,34 +346,55 @@ def ensure_dataset(
     seed: int = 0,
     dataset_id: str | None = None,
     env_kwargs: dict | None = None,
+    progress: bool = True,
 ) -> str:
     """The id of a dataset of ``n_demos`` demos of ``env_id`` from generator ``seed``, generated
     if absent.
 
     An explicit ``dataset_id`` is used as it is (generated with ``n_demos`` / ``seed`` if it does
-    not exist). Without one, the task's default dataset is used only when it holds exactly
-    ``n_demos`` demos from ``seed``; otherwise ``vfp/<task>/scripted-<n>-vN`` is (so a 480-demo
-    budget never trains silently on the 200-demo default set, whichever was made first).
+    not exist). Without one, the task's default dataset is used only when it was generated with
+    exactly these demos, seed and env arguments, in every mode; otherwise
+    ``<ns>/<task>/scripted-<n>-vN`` is, on the same condition (so a 480-demo budget never trains
+    silently on the 200-demo default set, whichever was made first); ``ValueError`` when both
+    exist and neither matches.
     """
     if dataset_id is None:
-        dataset_id = default_dataset_id(env_id, env_kwargs)
-        if dataset_path(dataset_id).exists() and not _generated_with(dataset_id, n_demos, seed):
-            stem, _, version = dataset_id.rpartition("-v")
-            dataset_id = f"{stem}-{n_demos}-v{version}"
+        env_id, env_kwargs = vfp_envs.resolve_env(env_id, env_kwargs)
+        default = default_dataset_id(env_id, env_kwargs)
+        stem, _, version = default.rpartition("-v")
+        candidates = (default, f"{stem}-{n_demos}-v{version}")
+        wanted = vfp_envs.task_spec(env_id).demo_kwargs(env_kwargs)
+        usable = [
+            c for c in candidates
+            if not dataset_path(c).exists() or _generated_with(c, n_demos, seed, wanted)
+        ]  # fmt: skip
+        if not usable:
+            raise ValueError(
+                f"the datasets {list(candidates)} exist but were not generated with {n_demos} "
+                f"demos, seed {seed} and env arguments {wanted}; pass a dataset id of your own"
+            )
+        dataset_id = usable[0]
     if not dataset_path(dataset_id).exists():
         summary = generate_dataset(
-            env_id, n_demos, seed=seed, dataset_id=dataset_id, env_kwargs=env_kwargs
-        )
+            env_id, n_demos, seed=seed, dataset_id=dataset_id, env_kwargs=env_kwargs,
+            progress=progress,
+        )  # fmt: skip
         print(summary.format().split("\n  mode")[0])
     else:
         print(f"using dataset {dataset_id} ({dataset_path(dataset_id)})")
     return dataset_id
 
 
-def _generated_with(dataset_id: str, n_demos: int, seed: int) -> bool:
-    """Whether a generated dataset holds ``n_demos`` demos from generator ``seed``."""
+def _generated_with(dataset_id: str, n_demos: int, seed: int, env_kwargs: dict) -> bool:
+    """Whether a generated dataset holds ``n_demos`` demos of every mode from generator ``seed``,
+    recorded with ``env_kwargs``."""
     summary = dataset_path(dataset_id) / "generation_summary.json"
     if not summary.exists():
         return False
     record = json.loads(summary.read_text())
-    return record.get("kept") == n_demos and record.get("seed") == seed
+    return (
+        record.get("kept") == n_demos
+        and record.get("seed") == seed
+        and record.get("mode") is None
+        and record.get("env_kwargs") == json.loads(json.dumps(env_kwargs))
+    )

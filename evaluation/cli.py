@@ -1,7 +1,8 @@
 """The ``vfp`` command line: parses arguments and dispatches to the packages' functions.
 
-Built on argparse: the options of ``vfp compare`` are the fields of ``CompareConfig`` and take
-their defaults from it, so the dataclass stays the one source of the defaults.
+Built on argparse: the options of ``vfp compare`` fill a ``CompareConfig``; those with a value
+by default read it from the dataclass, the others leave its ``None`` (the protocol's or the
+task's value), so the defaults have one source.
 """
 
 from __future__ import annotations
@@ -260,7 +261,7 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--episodes", type=int, default=200, help="successful episodes to keep")
     g.add_argument("--seed", type=int, default=0)
     g.add_argument("--mode", type=int, default=None, help="demonstrate only this mode id")
-    g.add_argument("--dataset-id", default=None, help="default vfp/<task>/scripted-v0")
+    g.add_argument("--dataset-id", default=None, help="default: the task's <ns>/<task>/scripted-vN")
     g.add_argument("--overwrite", action="store_true", help="replace an existing dataset")
     g.add_argument("--workers", type=int, default=None, help="processes (default: auto)")
     _add_env_kwargs(g)
@@ -331,7 +332,7 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("--video", action="store_true", help="write a short mp4 per policy")
     c.add_argument("--out", type=Path, default=Path(CompareConfig.out), help="(suite: runs/SUITE)")
     c.add_argument("--preset", default=CompareConfig.preset)
-    c.add_argument("--dataset", default=None, help="default vfp/<task>/scripted-v0")
+    c.add_argument("--dataset", default=None, help="default: the task's <ns>/<task>/scripted-vN")
     c.add_argument("--episodes", type=int, default=None, help="evaluation rollouts")
     c.add_argument("--device", default=None)
     _add_env_kwargs(c)

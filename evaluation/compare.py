@@ -24,7 +24,8 @@ POLICY_LABELS = {"dp": "DP", "fp": "FlowPolicy", "fm": "FM", "vfp": "VFP"}
 
 @dataclass
 class CompareConfig:
-    """What ``vfp compare`` runs; every field is a ``vfp compare`` option of the same name.
+    """What ``vfp compare`` runs (its options set these fields: ``--env`` ``env_id``,
+    ``--dataset`` ``dataset_id``, ``--episodes`` ``n_episodes``, the others by their names).
 
     Budgets (demos, steps, seeds, rollouts) come from ``protocol`` unless a field overrides
     them; task settings (actions per plan, rollouts per context, demo recording) from the task's
@@ -63,6 +64,12 @@ class CompareConfig:
     """Rollouts per start context; None: the task's (``TaskSpec.rollouts_per_context``)."""
     progress: bool = True
     """Progress bars and per-policy summaries while running."""
+
+    def __post_init__(self) -> None:
+        for name in ("train_seeds", "train_steps", "n_episodes", "rollouts_per_context"):
+            value = getattr(self, name)
+            if value is not None and (isinstance(value, bool) or int(value) != value or value < 1):
+                raise ValueError(f"{name}={value!r}; expected an int >= 1 (or None: the default)")
 
 
 @dataclass
@@ -212,8 +219,9 @@ def compare(config: CompareConfig | None = None) -> CompareReport:
     env_id, env_kwargs = vfp_envs.resolve_env(cfg.env_id, cfg.env_kwargs)
     task = vfp_envs.task_spec(env_id)
     proto = zoo.get_protocol(cfg.protocol or task.protocol)
-    for name in cfg.policies:  # unknown names fail here, before any work
-        zoo.make_policy(name, obs_dim=1, action_dim=1, preset=cfg.preset)
+    for name in cfg.policies:  # unknown names and config fields fail here, before any work
+        overrides = {**task.policy_overrides(), **cfg.overrides.get(name, {})}
+        zoo.make_policy(name, obs_dim=1, action_dim=1, preset=cfg.preset, **overrides)
     proto = replace(
         proto,
         train_seeds=cfg.train_seeds or proto.train_seeds,
@@ -227,16 +235,16 @@ def compare(config: CompareConfig | None = None) -> CompareReport:
     checkpoints = cfg.checkpoints
     start = time.perf_counter()
     dataset_id = cfg.dataset_id
-    if any(name not in checkpoints for name in cfg.policies):
+    if any(not checkpoints.get(name) for name in cfg.policies):
         dataset_id = demos.ensure_dataset(
-            env_id, proto.n_demos, proto.demo_seed, dataset_id, env_kwargs
+            env_id, proto.n_demos, proto.demo_seed, dataset_id, env_kwargs, cfg.progress
         )
     results: dict[str, EvalResult] = {}
     timings: dict[str, float] = {}
     dataset = None
     for name in cfg.policies:
         t0 = time.perf_counter()
-        trained = list(checkpoints.get(name, []))
+        trained = list(checkpoints.get(name) or [])
         for k in range(0 if trained else proto.train_seeds):
             ckpt = out / "checkpoints" / _checkpoint_name(name, k, proto.train_seeds)
             _, dataset = zoo.train_policy(
@@ -260,8 +268,12 @@ def compare(config: CompareConfig | None = None) -> CompareReport:
         from evaluation.video import record_video
 
         for name in results:
-            first = checkpoints.get(name, [None])[0]
-            ckpt = first or str(out / "checkpoints" / _checkpoint_name(name, 0, proto.train_seeds))
+            given = checkpoints.get(name)
+            ckpt = (
+                given[0]
+                if given
+                else str(out / "checkpoints" / _checkpoint_name(name, 0, proto.train_seeds))
+            )
             agent = zoo.ActionChunkController(zoo.load_policy(ckpt), num_envs=1)
             paths[f"video_{name}"] = record_video(
                 agent, env_id, out / f"video_{name}.mp4", seed=proto.eval_seed,
@@ -272,7 +284,7 @@ def compare(config: CompareConfig | None = None) -> CompareReport:
         "protocol": proto.name,
         "dataset_id": dataset_id,
         "preset": cfg.preset,
-        "train_steps": {n: proto.steps_for(n) for n in cfg.policies if n not in checkpoints},
+        "train_steps": {n: proto.steps_for(n) for n in cfg.policies if not checkpoints.get(n)},
         "train_seeds": proto.train_seeds,
         "eval_seed": proto.eval_seed,
         "env_kwargs": env_kwargs,
@@ -293,4 +305,5 @@ def _return_label(env_id: str) -> str | None:
     import vfp_envs
 
     cls = vfp_envs.task_class(env_id)
-    return cls.return_label if issubclass(cls, vfp_envs.MultiModalTask) else None
+    is_task = isinstance(cls, type) and issubclass(cls, vfp_envs.MultiModalTask)
+    return cls.return_label if is_task else None

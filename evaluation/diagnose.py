@@ -1,6 +1,6 @@
 """``vfp diagnose``: why a VFP works or not, measured on its own training data.
 
-Reports (DESIGN.md lessons: the posterior decodes well, prior samples did not):
+Reports (a VFP whose posterior decodes well can still fail through its prior samples):
 - chunk error of one-step chunks decoded from *posterior* latents vs from *prior* samples, each
   against the nearest demonstrated chunk among windows with nearby states (multi-modal data has
   several right answers per state, so "nearest demo chunk" is the fair reference);

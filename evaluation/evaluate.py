@@ -30,7 +30,7 @@ class Agent(Protocol):
 class EvalResult:
     """Evaluation of one policy (or the mean over several training seeds) on one env.
 
-    Field names are the public API (DESIGN.md) and the keys of ``results.json``. ``entropy``
+    Field names are the public API and the keys of ``results.json``. ``entropy``
     and ``mode_counts`` are over the modes of successful episodes, or, for envs whose class
     sets ``modes_need_success = False`` (Kitchen: the first task), of every episode whose mode
     was determined.

@@ -50,11 +50,11 @@ class Protocol:
 
 
 PROTOCOLS = {
-    # <= 15 min on 2 CPU cores, demos included (vfp quickstart); equal CPU time per policy: a
-    # step of FP (two velocity passes) or VFP (all K experts + OT) costs ~1.7-2x a DP step.
+    # The quickstart: equal CPU time per policy (a step of FP, two velocity passes, or VFP, all
+    # K experts + OT, costs more than a DP step; docs/experiment-record.md).
     "quickstart": Protocol("quickstart", n_demos=200, train_steps=12000, train_seeds=1,
                            n_eval_episodes=100, policy_steps={"fp": 8000, "vfp": 7000}),
-    # D3IL-like: more data, 3 training seeds, 480 evaluation rollouts; <= 75 min on 2 cores.
+    # D3IL-like: more data, 3 training seeds, 480 evaluation rollouts.
     "paper": Protocol("paper", n_demos=480, train_steps=16000, train_seeds=3,
                       n_eval_episodes=480, policy_steps={"fp": 10000, "vfp": 9000}),
     # Meta-World (DP3 / FlowPolicy: 10 expert demos per task, 20 evaluation episodes), half the
@@ -75,11 +75,20 @@ def get_protocol(protocol: str | Protocol) -> Protocol:
 
 
 def dataset_env_id(dataset_id: str) -> str | None:
-    """The env id a Minari dataset was recorded on (None if it names none)."""
+    """The env id a Minari dataset was recorded on (None if it names none). An id that no module
+    has registered in this process (a task of a user's package) is registered from the
+    dataset's spec, whose entry point imports that package when the env is built."""
+    import gymnasium as gym
     import minari
 
     spec = minari.load_dataset(dataset_id).env_spec
-    return None if spec is None else spec.id
+    if spec is None:
+        return None
+    if spec.id not in gym.registry and isinstance(spec.entry_point, str):
+        gym.register(
+            id=spec.id, entry_point=spec.entry_point, max_episode_steps=spec.max_episode_steps
+        )
+    return spec.id
 
 
 def _trained_on(dataset_id: str) -> dict[str, Any]:

@@ -100,6 +100,20 @@ def test_protocol_dataset_has_the_protocols_size(tmp_path, monkeypatch):
     assert demos.dataset_path(second).stat().st_mtime_ns == stamp  # reused, not regenerated
 
 
+def test_a_single_mode_default_dataset_is_not_taken_for_a_protocols(tmp_path, monkeypatch):
+    """A default-id dataset recorded in one mode (or with other env arguments) is never
+    reused as a protocol's all-mode dataset."""
+    import demos
+    from demos import ensure_dataset
+
+    monkeypatch.setenv("MINARI_DATASETS_PATH", str(tmp_path))
+    demos.generate_dataset("vfp/Avoiding-v0", 3, mode=5, progress=False)
+    chosen = ensure_dataset("vfp/Avoiding-v0", 3, progress=False)
+    assert chosen == "vfp/avoiding/scripted-3-v0"
+    episodes = demos.load_minari(chosen).iterate_episodes()
+    assert len({int(ep.infos["demo_mode"][0]) for ep in episodes}) == 3  # not the one-mode set
+
+
 @pytest.mark.slow
 def test_kitchen_compare_reports_tasks_per_episode(tmp_path, capsys):
     """Kitchen runs through `vfp compare` (demos, training, evaluation) and its table carries the
@@ -180,4 +194,6 @@ def test_unknown_names_get_one_clear_error(tmp_path):
         compare(CompareConfig(policies=("dp", "nope"), out=tmp_path))
     with pytest.raises(ValueError, match="unknown env id"):
         vfp_envs.task_spec("vfp/Nope-v0")
+    with pytest.raises(ValueError, match="train_steps=0; expected an int >= 1"):
+        CompareConfig(train_steps=0, out=tmp_path)
     assert not any(tmp_path.iterdir())  # nothing was written

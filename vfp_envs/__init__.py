@@ -10,8 +10,6 @@ the suite (modes, hooks, its defaults) is in :mod:`vfp_envs.task`.
 
 from __future__ import annotations
 
-import gymnasium as gym
-
 from vfp_envs.avoiding import AvoidingEnv
 from vfp_envs.cups import CupsNestingEnv
 from vfp_envs.kitchen import KitchenEnv
@@ -58,10 +56,17 @@ register_task("vfp/Kitchen-v0", "vfp_envs.kitchen:KitchenEnv", max_episode_steps
 register_task("vfp/Kitchen-v1", "vfp_envs.kitchen:KitchenV1Env", max_episode_steps=650)
 register_task("vfp/CupsNesting-v0", "vfp_envs.cups:CupsNestingEnv", max_episode_steps=500)
 register_task("vfp/TubesPlacement-v0", "vfp_envs.tubes:TubesPlacementEnv", max_episode_steps=900)
+# Meta-World tasks (one id, the task is ``env_name``); not one of the multi-modal ``ENV_IDS``.
+register_task(METAWORLD_ENV_ID, "vfp_envs.metaworld:MetaWorldEnv", max_episode_steps=200)
 
 #: Every multi-modal environment id this package registers (the suite-wide env tests run on
 #: these; ``vfp/MetaWorld-v0`` has its own tests).
-ENV_IDS = tuple(env_id for env_id in gym.registry if env_id.startswith("vfp/"))
-
-# Meta-World tasks (one id, the task is ``env_name``); not one of the multi-modal ``ENV_IDS``.
-register_task(METAWORLD_ENV_ID, "vfp_envs.metaworld:MetaWorldEnv", max_episode_steps=200)
+ENV_IDS = (
+    "vfp/Avoiding-v0",
+    "vfp/Pushing-v0",
+    "vfp/Sorting-v0",
+    "vfp/Kitchen-v0",
+    "vfp/Kitchen-v1",
+    "vfp/CupsNesting-v0",
+    "vfp/TubesPlacement-v0",
+)

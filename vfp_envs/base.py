@@ -1,6 +1,6 @@
 """Shared machinery for the suite's MuJoCo environments.
 
-Every ``vfp/*`` environment follows one contract (DESIGN.md, "Environments"): flat float32 Box
+Every ``vfp/*`` environment follows one contract: flat float32 Box
 spaces, ``info["is_success"]`` and ``info["mode"]`` on every step (reset included), all
 randomness from ``self.np_random``, a renderer created lazily on the first ``render()`` call so
 that async vector envs can pickle the env, and bad actions rejected *before* the simulator is

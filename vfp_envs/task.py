@@ -25,7 +25,7 @@ from typing import Any, ClassVar
 
 import gymnasium as gym
 import numpy as np
-from gymnasium.envs.registration import load_env_creator
+from gymnasium.envs.registration import load_env_creator, parse_env_id
 
 __all__ = [
     "MultiModalTask",
@@ -84,8 +84,7 @@ class TaskSpec:
         """The default dataset of ``env_id`` made with ``env_kwargs``:
         ``vfp/Avoiding-v0`` -> ``vfp/avoiding/scripted-v0``, ``mypkg:ext/Line-v1`` ->
         ``ext/line/scripted-v1`` (the env's namespace, ``vfp`` when it has none)."""
-        namespace, _, env_name = env_id.rpartition(":")[2].rpartition("/")
-        base, _, version = env_name.rpartition("-v")
+        namespace, base, version = parse_env_id(env_id.rpartition(":")[2])
         if self.dataset_name is None:
             name = re.sub(r"(?<=[a-z])(?=[A-Z])", "-", base).lower()
         else:
@@ -155,7 +154,10 @@ _EXIT_HOOKED = False
 
 def _close_rendering_envs() -> None:
     for env in list(_OPEN_RENDERING):
-        env.close()
+        try:
+            env.close()
+        except Exception:  # noqa: BLE001 - the interpreter is exiting; close the others
+            pass
 
 
 def register_task(env_id: str, entry_point: str, max_episode_steps: int | None = None) -> None:
@@ -192,7 +194,7 @@ def _registered_spec(env_id: str) -> gym.envs.registration.EnvSpec:
 
 
 def task_class(env_id: str) -> type:
-    """The class registered for ``env_id``, without building an env."""
+    """The class (or factory) registered for ``env_id``, without building an env."""
     entry = _registered_spec(env_id).entry_point
     return load_env_creator(entry) if isinstance(entry, str) else entry
 

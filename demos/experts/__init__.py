@@ -25,9 +25,13 @@ def expert_class(env_id: str) -> type[ScriptedExpert]:
             "(TaskSpec.expert); every vfp/* task has one"
         )
     module, _, name = entry.partition(":")
-    cls = getattr(importlib.import_module(module), name)
+    cls = importlib.import_module(module)
+    for part in name.split("."):
+        cls = getattr(cls, part, None)
     if not (isinstance(cls, type) and issubclass(cls, ScriptedExpert)):
-        raise TypeError(f"{entry} (the expert of {env_id}) is not a demos.ScriptedExpert")
+        raise ValueError(
+            f"TaskSpec.expert={entry!r} of {env_id} names no demos.ScriptedExpert subclass"
+        )
     return cls
 
 

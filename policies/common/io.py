@@ -11,8 +11,6 @@ from pathlib import Path
 import torch
 from safetensors.torch import load_file
 
-from demos.io import swap_into_place
-
 __all__ = ["atomic_write_dir", "cpu_state_dict", "read_safetensors"]
 
 
@@ -33,6 +31,9 @@ def atomic_write_dir(target: str | os.PathLike, write: Callable[[Path], None]) -
     target.parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(prefix=f".{target.name}.tmp-", dir=target.parent))
     try:
+        # demos.io is stdlib-only; imported here so that importing policies loads no env code.
+        from demos.io import swap_into_place
+
         write(tmp)
         if target.exists():
             for entry in target.iterdir():
