@@ -388,17 +388,8 @@ class KitchenV1Env(KitchenEnv):
         demo_env_kwargs={"action_type": "joint_position", "action_noise": DART_NOISE},
     )
 
-    def __init__(
-        self,
-        tasks: tuple[str, ...] | list[str] = TASKS,
-        render_mode: str | None = None,
-        width: int = 480,
-        height: int = 480,
-        action_type: str = "joint_position",
-        action_noise: float = 0.0,
-        noise_hold: int = 1,
-    ) -> None:
-        super().__init__(tasks, render_mode, width, height, action_type, action_noise, noise_hold)
+    def __init__(self, *args: Any, action_type: str = "joint_position", **kwargs: Any) -> None:
+        super().__init__(*args, action_type=action_type, **kwargs)
 
 
 def _physics_state(model: mujoco.MjModel, data: mujoco.MjData) -> np.ndarray:
