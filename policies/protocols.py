@@ -78,10 +78,15 @@ def dataset_env_id(dataset_id: str) -> str | None:
     """The env id a Minari dataset was recorded on (None if it names none). An id that no module
     has registered in this process (a task of a user's package) is registered from the
     dataset's spec, whose entry point imports that package when the env is built."""
-    import gymnasium as gym
     import minari
 
-    spec = minari.load_dataset(dataset_id).env_spec
+    return _registered_env_id(minari.load_dataset(dataset_id).env_spec)
+
+
+def _registered_env_id(spec: Any) -> str | None:
+    """``spec.id``, registered from the spec's entry point if this process has not yet."""
+    import gymnasium as gym
+
     if spec is None:
         return None
     if spec.id not in gym.registry and isinstance(spec.entry_point, str):
@@ -91,12 +96,11 @@ def dataset_env_id(dataset_id: str) -> str | None:
     return spec.id
 
 
-def _trained_on(dataset_id: str) -> dict[str, Any]:
-    """What a policy trained on ``dataset_id`` records: the dataset, its env and action space."""
-    import minari
+def _trained_on(dataset_id: str, data: Any) -> dict[str, Any]:
+    """What a policy trained on ``dataset_id`` (the loaded Minari dataset ``data``) records: the
+    dataset, its env and action space."""
     from gymnasium import spaces
 
-    data = minari.load_dataset(dataset_id)
     spec, space = data.env_spec, data.action_space
     record: dict[str, Any] = {
         "dataset_id": dataset_id,
@@ -133,14 +137,16 @@ def train_policy(
     (``TaskSpec.n_action_steps``), which ``overrides`` take precedence over. ``dataset`` is a
     ``SequenceDataset`` to reuse when its windows match the policy's.
     """
+    import minari
     import torch
 
     import demos
     import vfp_envs
 
     proto = get_protocol(protocol)
+    data = minari.load_dataset(dataset_id)  # metadata only: env spec, spaces
     if env_id is None:
-        env_id = dataset_env_id(dataset_id)
+        env_id = _registered_env_id(data.env_spec)
     task = vfp_envs.task_spec(env_id) if env_id is not None else vfp_envs.TaskSpec()
     overrides = {**task.policy_overrides(), **(overrides or {})}
     cfg = make_policy(name, obs_dim=1, action_dim=1, preset=preset, **overrides).config
@@ -155,7 +161,7 @@ def train_policy(
         name, obs_dim=dataset.obs_dim, action_dim=dataset.action_dim, stats=dataset.stats,
         preset=preset, **overrides,
     )  # fmt: skip
-    policy.trained_on = _trained_on(dataset_id)  # the EMA copy, saved, inherits it
+    policy.trained_on = _trained_on(dataset_id, data)  # the EMA copy, saved, inherits it
     train_cfg = TrainConfig(
         steps=steps if steps is not None else proto.steps_for(name),
         batch_size=batch_size if batch_size is not None else proto.batch_size,

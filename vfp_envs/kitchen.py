@@ -68,6 +68,16 @@ MAX_NOISE = {"joint_velocity": 1.0, "joint_position": MAX_JOINT_STEP}
 DART_NOISE = 0.012
 
 
+def check_action_type(action_type: str) -> str:
+    """``action_type`` itself, or ``ValueError`` listing the Kitchen action modes."""
+    if action_type not in ACTION_TYPES:
+        raise ValueError(
+            f"action_type={action_type!r} is not a Kitchen action mode; expected one of "
+            f"{list(ACTION_TYPES)}"
+        )
+    return action_type
+
+
 def _wrapped_class():
     # Imported lazily: gymnasium_robotics takes ~1 s to import, and only this env needs it.
     from gymnasium_robotics.envs.franka_kitchen import KitchenEnv
@@ -218,12 +228,7 @@ class KitchenEnv(ActionNoise, MultiModalTask, gym.Env):
         action_noise: float = 0.0,
         noise_hold: int = 1,
     ) -> None:
-        if action_type not in ACTION_TYPES:
-            raise ValueError(
-                f"action_type={action_type!r} is not a Kitchen action mode; expected one of "
-                f"{list(ACTION_TYPES)}"
-            )
-        self.action_type = action_type
+        self.action_type = check_action_type(action_type)
         self.noise_unit = "rad" if action_type == "joint_position" else "(normalised velocity)"
         self._setup_noise(action_noise, noise_hold, MAX_NOISE[action_type])
         tasks = (tasks,) if isinstance(tasks, str) else tuple(tasks)
@@ -407,5 +412,6 @@ __all__ = [
     "KitchenV1Env",
     "SUCCESS_TASKS",
     "TASKS",
+    "check_action_type",
     "kitchen_model_path",
 ]

@@ -12,10 +12,10 @@ import numpy as np
 
 from demos.experts.base import ScriptedExpert
 from vfp_envs.kitchen import (
-    ACTION_TYPES,
     JOINT_LIMITS,
     SUCCESS_TASKS,
     TASKS,
+    check_action_type,
     kitchen_model_path,
 )
 
@@ -334,12 +334,7 @@ class KitchenExpert(ScriptedExpert):
         action_type: str = "joint_velocity",
     ) -> None:
         super().__init__()
-        if action_type not in ACTION_TYPES:
-            raise ValueError(
-                f"action_type={action_type!r} is not a Kitchen action mode; expected one of "
-                f"{list(ACTION_TYPES)}"
-            )
-        self.action_type = action_type
+        self.action_type = check_action_type(action_type)
         self.fixed_order = None if order is None else tuple(_task_index(t) for t in order)
         if self.fixed_order is not None and len(set(self.fixed_order)) != len(self.fixed_order):
             raise ValueError(f"order {order!r} repeats a task; expected distinct tasks")
