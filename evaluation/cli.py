@@ -8,6 +8,7 @@ task's value), so the defaults have one source.
 from __future__ import annotations
 
 import argparse
+import json
 import sys
 from pathlib import Path
 
@@ -128,12 +129,16 @@ def cmd_train(args: argparse.Namespace) -> int:
     return 0
 
 
+N_ACT_HELP = "actions executed per plan (default: the checkpoint's)"
+
+
 def cmd_eval(args: argparse.Namespace) -> int:
     from evaluation.evaluate import evaluate
 
     ckpts = args.checkpoint
+    loaded = [_with_action_steps(c, args.n_action_steps) for c in ckpts]
     result = evaluate(
-        ckpts if len(ckpts) > 1 else ckpts[0],
+        loaded if len(loaded) > 1 else loaded[0],
         args.env,
         n_episodes=args.episodes,
         seed=args.seed,
@@ -144,6 +149,40 @@ def cmd_eval(args: argparse.Namespace) -> int:
     print(result.summary())
     out = args.out or Path(ckpts[0]) / "eval.json"
     print(f"wrote {result.save_json(out)}")
+    return 0
+
+
+def _with_action_steps(checkpoint: str, n_action_steps: int | None):
+    """The checkpoint directory, or with ``n_action_steps`` its policy executing that many
+    actions per plan (the chunk it predicts is unchanged)."""
+    if n_action_steps is None:
+        return checkpoint
+    import dataclasses
+
+    import policies
+
+    policy = policies.load_policy(checkpoint)
+    policy.config = dataclasses.replace(policy.config, n_action_steps=n_action_steps)
+    policy.name = f"{Path(checkpoint).name} ({n_action_steps} actions per plan)"
+    return policy
+
+
+def cmd_probe(args: argparse.Namespace) -> int:
+    from evaluation.probe import format_probe, probe
+
+    report = probe(
+        _with_action_steps(args.checkpoint, args.n_action_steps),
+        args.env,
+        handovers=tuple(args.handover),
+        n_episodes=args.episodes,
+        seed=args.seed,
+        env_kwargs=_env_kwargs(args.env_kwargs),
+        dataset_id=args.dataset,
+    )
+    print(format_probe(report))
+    out = args.out or Path(args.checkpoint) / "probe.json"
+    out.write_text(json.dumps(report, indent=2))
+    print(f"wrote {out}")
     return 0
 
 
@@ -308,7 +347,21 @@ def build_parser() -> argparse.ArgumentParser:
     _add_env_kwargs(e)
     e.add_argument("--rollouts-per-context", type=int, default=1, help=CONTEXT_HELP)
     e.add_argument("--out", type=Path, default=None, help="JSON path (default CKPT/eval.json)")
+    e.add_argument("--n-action-steps", type=int, default=None, help=N_ACT_HELP)
     e.set_defaults(func=cmd_eval)
+
+    pr = sub.add_parser("probe", help="where long-horizon rollouts fail (expert hand-overs)")
+    pr.add_argument("--checkpoint", required=True)
+    pr.add_argument("--env", required=True)
+    pr.add_argument("--handover", type=int, nargs="+", default=[0, 1, 2, 3],
+                    help="the expert acts until the return reaches each of these")  # fmt: skip
+    pr.add_argument("--episodes", type=int, default=50)
+    pr.add_argument("--seed", type=int, default=10_000)
+    pr.add_argument("--dataset", default=None, help="Minari id: also off-support distances")
+    pr.add_argument("--n-action-steps", type=int, default=None, help=N_ACT_HELP)
+    _add_env_kwargs(pr)
+    pr.add_argument("--out", type=Path, default=None, help="JSON path (default CKPT/probe.json)")
+    pr.set_defaults(func=cmd_probe)
 
     c = sub.add_parser("compare", help="train and compare policies on the same seeds")
     c.add_argument("--env", default=None, help=f"default {CompareConfig.env_id}")

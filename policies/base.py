@@ -19,6 +19,7 @@ import dataclasses
 import importlib
 import inspect
 import json
+import math
 import os
 import typing
 from collections.abc import Mapping
@@ -102,6 +103,11 @@ class PolicyConfig:
     """UNet conv kernel size."""
     unet_n_groups: int = 8
     """UNet GroupNorm groups."""
+    range_eps: float = 1e-6
+    """Smallest data range the normaliser stretches to [-1, 1]: a dimension whose range in the
+    demos is narrower (observation noise on a joint that hardly moves) is scaled as if its range
+    were ``range_eps``, centred on its midpoint, so its noise stays small (Diffusion Policy's
+    ``range_eps``, there 1e-4). Ranges below 1e-6 count as constant (scale 1)."""
 
     def __post_init__(self) -> None:
         _coerce_and_check_types(self)
@@ -113,6 +119,8 @@ class PolicyConfig:
                 f"n_obs_steps - 1 + n_action_steps = {self.n_obs_steps - 1 + self.n_action_steps}"
                 f" exceeds horizon={self.horizon}: the executed actions must lie inside the chunk"
             )
+        if not (math.isfinite(self.range_eps) and self.range_eps > 0):
+            raise ConfigError(f"range_eps must be a positive number, got {self.range_eps!r}")
         self._check_choice("backbone", ("mlp", "unet"))
         if self.backbone == "unet" and self.horizon % 2 ** (len(self.unet_down_dims) - 1):
             raise ConfigError(
@@ -208,15 +216,24 @@ class Normalizer(nn.Module):
 
     ``x_n = scale * x + offset`` with ``scale = 2 / (max - min)``, ``offset = -1 - scale * min``.
     A dimension with (near) zero range is constant in the data: it maps to 0 (``scale = 1``), so
-    a constant input neither divides by zero nor dominates. All values are buffers, so they are
-    saved in ``model.safetensors``. Without ``stats`` the normaliser is the identity and
-    ``fitted`` is False (the trainer then fits it from the dataset).
+    a constant input neither divides by zero nor dominates; one whose range is below
+    ``range_eps`` is scaled by ``2 / range_eps`` about its midpoint (it fills less than
+    [-1, 1]). All values are buffers, so they are saved in ``model.safetensors``. Without
+    ``stats`` the normaliser is the identity and ``fitted`` is False (the trainer then fits
+    it from the dataset).
     """
 
     def __init__(
-        self, obs_dim: int, action_dim: int, stats: Mapping[str, Any] | None = None
+        self,
+        obs_dim: int,
+        action_dim: int,
+        stats: Mapping[str, Any] | None = None,
+        range_eps: float = 1e-6,
     ) -> None:
         super().__init__()
+        if not (np.isfinite(range_eps) and range_eps > 0):
+            raise ValueError(f"range_eps must be a positive number, got {range_eps!r}")
+        self.range_eps = float(range_eps)
         for key, dim in (("obs", obs_dim), ("action", action_dim)):
             self.register_buffer(f"{key}_min", -torch.ones(dim))
             self.register_buffer(f"{key}_max", torch.ones(dim))
@@ -246,8 +263,11 @@ class Normalizer(nn.Module):
                 raise ValueError(f"stats[{key!r}] must be finite with min <= max")
             span = hi - lo
             constant = span < 1e-6
+            narrow = ~constant & (span < self.range_eps)
             scale = torch.where(constant, torch.ones_like(span), 2.0 / span.clamp_min(1e-6))
+            scale = torch.where(narrow, torch.full_like(span, 2.0 / self.range_eps), scale)
             offset = torch.where(constant, -lo, -1.0 - scale * lo)
+            offset = torch.where(narrow, -scale * (lo + hi) / 2, offset)
             for name, value in (("min", lo), ("max", hi), ("scale", scale), ("offset", offset)):
                 getattr(self, f"{key}_{name}").copy_(value)
         self.fitted.fill_(True)
@@ -386,7 +406,7 @@ class Policy(nn.Module, abc.ABC):
             )
         self.config = config
         self.cond_dim = config.n_obs_steps * config.obs_dim
-        self.normalizer = Normalizer(config.obs_dim, config.action_dim, stats)
+        self.normalizer = Normalizer(config.obs_dim, config.action_dim, stats, config.range_eps)
 
     # ---- what a method implements ---------------------------------------------------------
 

@@ -342,3 +342,54 @@ def test_a_policy_trained_on_one_action_type_is_refused_on_the_other(tmp_path):
         assert load_policy(out).trained_on == record
         with pytest.raises(ValueError, match=f"trained on vfp/Kitchen-{version}.*another env"):
             evaluate(out, f"vfp/Kitchen-{other}", n_episodes=1, env_kwargs=light, progress=False)
+
+
+def test_positions_observation_is_the_joint_positions_of_the_full_one():
+    from gymnasium.utils.env_checker import check_env
+
+    from vfp_envs.kitchen import POSITION_OBS
+
+    full, pos = gym.make("vfp/Kitchen-v1"), gym.make("vfp/Kitchen-v1", obs_type="positions")
+    assert pos.observation_space.shape == (30,)
+    obs_f, _ = full.reset(seed=4)
+    obs_p, _ = pos.reset(seed=4)
+    expert = demos.make_expert("vfp/Kitchen-v1", {"obs_type": "positions"})
+    expert.reset(obs_p, np.random.default_rng(4))
+    for _ in range(40):
+        np.testing.assert_array_equal(obs_p, obs_f[POSITION_OBS])
+        action = expert.act(obs_p)
+        obs_f, *_ = full.step(action)
+        obs_p, *_ = pos.step(action)
+    ep = demos.run_expert_episode(pos, expert, 3)
+    assert ep.success and ep.observations.shape[1] == 30
+    check_env(pos.unwrapped, skip_render_check=True)
+    with pytest.raises(ValueError, match="obs_type='pixels'.*'full', 'positions'"):
+        gym.make("vfp/Kitchen-v1", obs_type="pixels")
+    full.close()
+    pos.close()
+
+
+def test_probe_hands_over_after_the_experts_tasks_and_names_the_failure_phase(tmp_path):
+    from evaluation.probe import PHASES, format_probe, probe
+    from policies import train_policy
+
+    two = {"tasks": ["light switch", "slide cabinet"]}
+    dataset_id = "test/kitchen-two/scripted-v1"
+    demos.generate_dataset("vfp/Kitchen-v1", 2, dataset_id=dataset_id, env_kwargs=two,
+                           progress=False)  # fmt: skip
+    out = tmp_path / "dp"
+    train_policy("dp", dataset_id, out, steps=2, overrides={"mlp_width": 16, "mlp_depth": 1},
+                 progress=False)  # fmt: skip
+    report = probe(out, "vfp/Kitchen-v1", handovers=(0, 1), n_episodes=1, env_kwargs=two,
+                   dataset_id=dataset_id, progress=False)  # fmt: skip
+    alone, after_one = report["levels"]
+    # The expert's first task counts for the episode, not for the policy.
+    assert after_one["tasks_per_episode"] - after_one["policy_tasks_per_episode"] == 1.0
+    assert alone["tasks_per_episode"] == alone["policy_tasks_per_episode"]
+    for level in report["levels"]:
+        failures = round(level["episodes"] * (1 - level["success"]))
+        assert sum(level["phases"].values()) == failures
+        assert set(level["phases"]) <= set(PHASES)
+        assert level["off_support"] > 0
+    assert report["demo_support"] > 0
+    assert "| 1 |" in format_probe(report)

@@ -535,3 +535,23 @@ def test_own_policy_names_that_do_not_resolve_are_named(tmp_path):
 
         class Named(policies.Policy):
             name = "bc"
+
+
+def test_normaliser_keeps_noise_on_narrow_dimensions_small():
+    lo, hi = np.array([0.0, 5.0, 2.0], np.float32), np.array([2.0, 5.0002, 2.0], np.float32)
+    stats = {"obs": {"min": lo, "max": hi}, "action": {"min": lo[:1], "max": hi[:1]}}
+    wide = policies.Normalizer(3, 1, stats)
+    narrow = policies.Normalizer(3, 1, stats, range_eps=0.01)
+    x = torch.tensor([[0.0, 5.0, 2.0], [2.0, 5.0002, 2.0]])
+    # Default: a 2e-4 range of noise is stretched to [-1, 1]; with range_eps 0.01 it spans
+    # only +-0.02 about its midpoint. Wide dims are normalised alike; constant ones map to 0.
+    torch.testing.assert_close(wide.normalize_obs(x)[:, 1], torch.tensor([-1.0, 1.0]))
+    got = narrow.normalize_obs(x)[:, 1]
+    torch.testing.assert_close(got, torch.tensor([-0.02, 0.02]), atol=2e-4, rtol=0)
+    for norm in (wide, narrow):
+        torch.testing.assert_close(norm.normalize_obs(x)[:, 0], torch.tensor([-1.0, 1.0]))
+        torch.testing.assert_close(norm.normalize_obs(x)[:, 2], torch.tensor([0.0, 0.0]))
+    policy = policies.make_policy("dp", 3, 1, stats=stats, preset=None, range_eps=0.01, **TINY)
+    torch.testing.assert_close(policy.normalizer.normalize_obs(x), narrow.normalize_obs(x))
+    with pytest.raises(policies.ConfigError, match="range_eps must be a positive number, got 0"):
+        policies.make_policy("dp", 3, 1, preset=None, range_eps=0, **TINY)

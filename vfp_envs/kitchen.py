@@ -36,6 +36,12 @@ PERTURB_KETTLE_XY = 0.02
 KETTLE_XY_QPOS = (23, 24)
 
 OBS_DIM = 59
+#: The observation modes (``obs_type``): the wrapped env's full observation, or its joint
+#: positions only (robot and objects; Diffusion Policy's low-dimensional Kitchen observation).
+OBS_TYPES = ("full", "positions")
+#: Indices of the full observation that ``obs_type="positions"`` keeps: robot qpos (0-8) and
+#: object qpos (18-38).
+POSITION_OBS = np.r_[0:9, 18:39]
 ACTION_DIM = 9
 #: The action modes (``action_type``): normalised joint velocities (the wrapped env's action)
 #: or absolute joint positions.
@@ -76,6 +82,29 @@ def check_action_type(action_type: str) -> str:
             f"{list(ACTION_TYPES)}"
         )
     return action_type
+
+
+def check_obs_type(obs_type: str) -> str:
+    """``obs_type`` itself, or ``ValueError`` listing the Kitchen observation modes."""
+    if obs_type not in OBS_TYPES:
+        raise ValueError(
+            f"obs_type={obs_type!r} is not a Kitchen observation mode; expected one of "
+            f"{list(OBS_TYPES)}"
+        )
+    return obs_type
+
+
+#: The site each task's object is handled at (the expert's grasp / push reference), for
+#: rollout diagnostics: the hand's distance to the task it is working on.
+TASK_SITES = {
+    "microwave": "microhandle_site",
+    "kettle": "kettle_site",
+    "light switch": "light_site",
+    "slide cabinet": "slide_site",
+    "hinge cabinet": "hinge_site2",
+    "bottom burner": "knob2_site",
+    "top burner": "knob4_site",
+}
 
 
 def _wrapped_class():
@@ -140,8 +169,11 @@ class KitchenEnv(ActionNoise, MultiModalTask, gym.Env):
     wrong shape or a NaN/inf raises ``ValueError`` and leaves the simulator untouched.
 
     ## Observation space
-    `Box(-inf, inf, (59,), float32)`: the wrapped env's ``observation`` entry (noisy:
-    about 1e-3 on robot joints, 5e-5 on objects).
+    ``obs_type="full"`` (the default): `Box(-inf, inf, (59,), float32)`, the wrapped env's
+    ``observation`` entry (noisy: about 1e-3 on robot joints, 5e-5 on objects).
+    ``obs_type="positions"``: `Box(-inf, inf, (30,), float32)`, its joint positions only
+    (indices 0-8 and 18-38 below, :data:`POSITION_OBS`), as Diffusion Policy's Kitchen
+    observation.
 
     | index | observation                                    | unit      |
     |-------|------------------------------------------------|-----------|
@@ -181,6 +213,7 @@ class KitchenEnv(ActionNoise, MultiModalTask, gym.Env):
     - ``action_type``: ``"joint_velocity"`` (default of ``vfp/Kitchen-v0``) or
       ``"joint_position"`` (default of ``vfp/Kitchen-v1``); see Action space. Anything else
       raises ``ValueError`` listing both.
+    - ``obs_type``: ``"full"`` (default) or ``"positions"``; see Observation space.
     - ``action_noise``, ``noise_hold``: DART perturbations, for recording demonstrations
       (Laskey et al. 2017): a normal draw of std ``action_noise`` per arm entry (0-6, in the
       action's unit: normalised velocity up to 1, or rad of target up to 0.16) from
@@ -227,8 +260,11 @@ class KitchenEnv(ActionNoise, MultiModalTask, gym.Env):
         action_type: str = "joint_velocity",
         action_noise: float = 0.0,
         noise_hold: int = 1,
+        obs_type: str = "full",
     ) -> None:
         self.action_type = check_action_type(action_type)
+        self.obs_type = check_obs_type(obs_type)
+        self._obs_index = POSITION_OBS if obs_type == "positions" else slice(None)
         self.noise_unit = "rad" if action_type == "joint_position" else "(normalised velocity)"
         self._setup_noise(action_noise, noise_hold, MAX_NOISE[action_type])
         tasks = (tasks,) if isinstance(tasks, str) else tuple(tasks)
@@ -247,7 +283,8 @@ class KitchenEnv(ActionNoise, MultiModalTask, gym.Env):
         self._robot = self._kitchen.robot_env
         self._init_qpos = np.array(self._robot.init_qpos, dtype=np.float64)
         self.dt = float(self._robot.dt)
-        self.observation_space = spaces.Box(-np.inf, np.inf, shape=(OBS_DIM,), dtype=np.float32)
+        obs_dim = len(POSITION_OBS) if obs_type == "positions" else OBS_DIM
+        self.observation_space = spaces.Box(-np.inf, np.inf, shape=(obs_dim,), dtype=np.float32)
         if action_type == "joint_velocity":
             self.action_space = spaces.Box(-1.0, 1.0, shape=(ACTION_DIM,), dtype=np.float32)
         else:
@@ -288,7 +325,7 @@ class KitchenEnv(ActionNoise, MultiModalTask, gym.Env):
         obs, _ = self._kitchen.reset(seed=int(self.np_random.integers(2**31 - 1)))
         self._order = []
         self._reset_noise()
-        return obs["observation"].astype(np.float32), self._get_info()
+        return self._observation(obs), self._get_info()
 
     def step(self, action: Any) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
         action = self._perturb(self._validate_action(action))
@@ -301,7 +338,7 @@ class KitchenEnv(ActionNoise, MultiModalTask, gym.Env):
         self._order.extend(i for i in new if i not in self._order)
         info = self._get_info()
         return (
-            obs["observation"].astype(np.float32),
+            self._observation(obs),
             float(len(new)),
             info["is_success"],
             False,
@@ -320,7 +357,30 @@ class KitchenEnv(ActionNoise, MultiModalTask, gym.Env):
     def close(self) -> None:
         self._kitchen.close()
 
+    def task_distances(self) -> dict[str, float]:
+        """Each task's distance to its goal, the wrapped env's completion measure (a task
+        completes when it falls below 0.3): the norm of its object joints' offset from the goal."""
+        from gymnasium_robotics.envs.franka_kitchen import kitchen_env as wrapped
+
+        qpos = self.data.qpos
+        return {
+            t: float(
+                np.linalg.norm(qpos[wrapped.OBS_ELEMENT_INDICES[t]] - wrapped.OBS_ELEMENT_GOALS[t])
+            )
+            for t in self.tasks
+        }
+
+    def hand_to_sites(self) -> dict[str, float]:
+        """Distance (m) of the hand (``end_effector`` site) to each task's :data:`TASK_SITES`."""
+        hand = self.data.site("end_effector").xpos
+        return {
+            t: float(np.linalg.norm(self.data.site(TASK_SITES[t]).xpos - hand)) for t in self.tasks
+        }
+
     # -- helpers ----------------------------------------------------------------------------
+    def _observation(self, obs: dict[str, Any]) -> np.ndarray:
+        return obs["observation"][self._obs_index].astype(np.float32)
+
     def _make_wrapped(self):
         """A fresh wrapped ``FrankaKitchen-v1`` with this env's tasks and rendering settings."""
         return _wrapped_class()(
@@ -410,8 +470,11 @@ __all__ = [
     "JOINT_LIMITS",
     "KitchenEnv",
     "KitchenV1Env",
+    "OBS_TYPES",
     "SUCCESS_TASKS",
+    "TASK_SITES",
     "TASKS",
     "check_action_type",
+    "check_obs_type",
     "kitchen_model_path",
 ]

@@ -16,6 +16,7 @@ from vfp_envs.kitchen import (
     SUCCESS_TASKS,
     TASKS,
     check_action_type,
+    check_obs_type,
     kitchen_model_path,
 )
 
@@ -176,7 +177,9 @@ class KitchenArm:
     Nothing is read from the env's simulator; the observation carries every joint position.
     """
 
-    def __init__(self) -> None:
+    def __init__(self, obs_type: str = "full") -> None:
+        # Where the object joints start in the observation (obs[:9] is the robot's qpos).
+        self.qpos0 = OBS_QPOS0 if check_obs_type(obs_type) == "full" else 9
         self.model = _kitchen_model()
         self.data = mujoco.MjData(self.model)
         self.site = self.model.site("end_effector").id
@@ -191,7 +194,7 @@ class KitchenArm:
     def observe(self, obs: np.ndarray) -> None:
         d = self.data
         d.qpos[:9] = obs[:9]
-        d.qpos[9:] = obs[OBS_QPOS0 : OBS_QPOS0 + self.model.nq - 9]
+        d.qpos[9:] = obs[self.qpos0 : self.qpos0 + self.model.nq - 9]
         self._update()
 
     def _update(self) -> None:
@@ -321,7 +324,8 @@ class KitchenExpert(ScriptedExpert):
     ``"joint_position"``, where the action is the joint target the expert steers to this step,
     the servo setpoint its velocity command would produce (``observed q + 0.16 a``, gravity
     compensation included; clipped to the joint limits) and the fingers' 0.04 (open) / 0
-    (closed): the same control.
+    (closed): the same control. ``obs_type`` is the env's observation mode (``"full"`` or
+    ``"positions"``); the expert reads joint positions only, which both carry.
     """
 
     env_id = "vfp/Kitchen-v0"
@@ -332,6 +336,7 @@ class KitchenExpert(ScriptedExpert):
         order: Sequence[str | int] | None = None,
         num_tasks: int = SUCCESS_TASKS,
         action_type: str = "joint_velocity",
+        obs_type: str = "full",
     ) -> None:
         super().__init__()
         self.action_type = check_action_type(action_type)
@@ -339,7 +344,7 @@ class KitchenExpert(ScriptedExpert):
         if self.fixed_order is not None and len(set(self.fixed_order)) != len(self.fixed_order):
             raise ValueError(f"order {order!r} repeats a task; expected distinct tasks")
         self.num_tasks = int(num_tasks)
-        self.arm = KitchenArm()
+        self.arm = KitchenArm(obs_type)
         self.order: tuple[int, ...] = ()
 
     @property
@@ -531,8 +536,9 @@ class KitchenV1Expert(KitchenExpert):
         order: Sequence[str | int] | None = None,
         num_tasks: int = SUCCESS_TASKS,
         action_type: str = "joint_position",
+        obs_type: str = "full",
     ) -> None:
-        super().__init__(order, num_tasks, action_type)
+        super().__init__(order, num_tasks, action_type, obs_type)
 
 
 def _task_index(task: str | int) -> int:
