@@ -145,6 +145,7 @@ def cmd_eval(args: argparse.Namespace) -> int:
         num_envs=args.num_envs,
         env_kwargs=_env_kwargs(args.env_kwargs),
         rollouts_per_context=args.rollouts_per_context,
+        reset_options=_env_kwargs(args.reset_options),
     )
     print(result.summary())
     out = args.out or Path(ckpts[0]) / "eval.json"
@@ -348,6 +349,8 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--rollouts-per-context", type=int, default=1, help=CONTEXT_HELP)
     e.add_argument("--out", type=Path, default=None, help="JSON path (default CKPT/eval.json)")
     e.add_argument("--n-action-steps", type=int, default=None, help=N_ACT_HELP)
+    e.add_argument("--reset-options", nargs="*", metavar="KEY=VALUE",
+                   help="options of every reset, e.g. perturb=1.0 (Kitchen)")  # fmt: skip
     e.set_defaults(func=cmd_eval)
 
     pr = sub.add_parser("probe", help="where long-horizon rollouts fail (expert hand-overs)")

@@ -233,6 +233,7 @@ def evaluate(
     vectorization_mode: str | None = None,
     progress: bool = True,
     name: str | None = None,
+    reset_options: dict[str, Any] | None = None,
 ) -> EvalResult:
     """Evaluate a policy, a checkpoint directory, or a list of them (training seeds) on
     ``env_id``: success (+ Wilson 95% CI), reward, behaviour entropy, modes, lengths, latency,
@@ -243,6 +244,8 @@ def evaluate(
     from ``seed`` too. ``rollouts_per_context > 1`` repeats each start context for D3IL's
     conditional entropy. Works for any registered id with flat Box spaces; tasks without modes
     report ``entropy = None``. ``policy="expert"`` evaluates the task's scripted expert.
+    ``reset_options`` go to every ``reset`` (e.g. Kitchen's perturbed starts,
+    ``{"perturb": 1.0}``).
     ``Meta-World/MT1`` (``env_kwargs={"env_name": task}``) is resolved to ``vfp/MetaWorld-v0``.
     """
     if n_episodes <= 0:
@@ -265,6 +268,7 @@ def evaluate(
                 vectorization_mode,
                 progress,
                 name,
+                reset_options,
             )
             for p in policy
         ]
@@ -280,6 +284,7 @@ def evaluate(
         vectorization_mode,
         progress,
         name,
+        reset_options or {},
     )
 
 
@@ -294,6 +299,7 @@ def _evaluate_one(
     vectorization_mode,
     progress,
     name,
+    reset_options,
 ) -> EvalResult:
     import torch
 
@@ -331,7 +337,9 @@ def _evaluate_one(
         num_modes, modes_need_success = int(task.num_modes or 0), bool(task.modes_need_success)
         probe.close()
         torch.manual_seed(seed)
-        rollouts = _rollouts(env, agent, n_episodes, seed, rollouts_per_context, progress, label)
+        rollouts = _rollouts(
+            env, agent, n_episodes, seed, rollouts_per_context, progress, label, reset_options
+        )
     finally:
         env.close()
 
@@ -390,13 +398,14 @@ def _info_at(info: dict[str, Any], key: str, i: int, default: Any) -> Any:
     return default
 
 
-def _rollouts(env, agent, n_episodes, seed, per_context, progress, label) -> list[dict]:
-    """Run ``n_episodes`` episodes; episode j is reset with seed + j // per_context."""
+def _rollouts(env, agent, n_episodes, seed, per_context, progress, label, options) -> list[dict]:
+    """Run ``n_episodes`` episodes; episode j is reset with seed + j // per_context (and the
+    reset ``options``)."""
     n = env.num_envs
     next_episode = n
     slot = np.arange(n)  # episode running in each env (>= n_episodes: idle)
     seeds = [seed + int(j) // per_context for j in slot]
-    obs, _ = env.reset(seed=seeds)
+    obs, _ = env.reset(seed=seeds, options=dict(options))
     agent.reset()
     live = {j: {"obs": [obs[j]], "experts": [], "return": 0.0} for j in range(n)}
     done: dict[int, dict] = {}
@@ -436,7 +445,7 @@ def _rollouts(env, agent, n_episodes, seed, per_context, progress, label) -> lis
                 seed + int(slot[i]) // per_context if ended[i] and slot[i] < n_episodes else None
                 for i in range(n)
             ]
-            new_obs, _ = env.reset(seed=reset_seeds, options={"reset_mask": ended})
+            new_obs, _ = env.reset(seed=reset_seeds, options={**options, "reset_mask": ended})
             obs = np.where(ended[:, None], new_obs, obs)
             agent.reset(ended)
             for i in np.flatnonzero(ended & (slot < n_episodes)):

@@ -393,3 +393,16 @@ def test_probe_hands_over_after_the_experts_tasks_and_names_the_failure_phase(tm
         assert level["off_support"] > 0
     assert report["demo_support"] > 0
     assert "| 1 |" in format_probe(report)
+
+
+def test_evaluation_starts_from_perturbed_starts_when_asked():
+    from evaluation import evaluate
+
+    env = gym.make("vfp/Kitchen-v1")
+    nominal, _ = env.reset(seed=7)
+    perturbed, _ = env.reset(seed=7, options={"perturb": 1.0})
+    env.close()
+    result = evaluate("expert", "vfp/Kitchen-v1", n_episodes=1, seed=7, num_envs=1,
+                      reset_options={"perturb": 1.0}, progress=False)  # fmt: skip
+    np.testing.assert_array_equal(result.trajectories[0][0], perturbed)
+    assert not np.array_equal(perturbed, nominal) and result.success_rate == 1.0
