@@ -113,9 +113,13 @@ def format_table(results: dict[str, EvalResult], return_label: str | None = None
     """The paper-style markdown table (Tables II/III): method, NFE, success, entropy, speed;
     with a context-conditional entropy column when the rollouts repeated start contexts, and
     a mean-return column headed ``return_label`` when given (the env's ``return_label``, e.g.
-    Kitchen's tasks completed per episode, the paper's Kitchen column)."""
+    Kitchen's tasks completed per episode, the paper's Kitchen column), and the return shares
+    p1 / ... / pn when the results carry them (Kitchen's ``return_levels``)."""
     conditional = any(r.entropy_conditional is not None for r in results.values())
-    columns = ["policy", "NFE", "success", *([return_label] if return_label else []), "entropy"]
+    levels = max((len(r.return_shares or ()) for r in results.values()), default=0)
+    shares = [" / ".join(f"p{j}" for j in range(1, levels + 1))] if levels else []
+    columns = ["policy", "NFE", "success", *([return_label] if return_label else []), *shares]
+    columns.append("entropy")
     columns += [*(["cond. entropy"] if conditional else []), "modes", "latency ms (p95)"]
     columns.append("active params")
     lines = ["| " + " | ".join(columns) + " |", "|" + "---|" * len(columns)]
@@ -143,6 +147,7 @@ def format_table(results: dict[str, EvalResult], return_label: str | None = None
         lines.append(
             f"| {_label(key)} | {nfe} | {r.success_rate:.2f}{std} | "
             + (f"{r.reward_mean:.2f} | " if return_label else "")
+            + (f"{' / '.join(f'{x:.2f}' for x in r.return_shares or ())} | " if levels else "")
             + f"{ent} | "
             f"{modes} | {lat} | {params} |"
         )

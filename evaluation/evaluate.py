@@ -59,6 +59,10 @@ class EvalResult:
     success_std: float | None = None
     entropy_std: float | None = None
     per_seed: list[dict[str, Any]] = field(default_factory=list)
+    return_shares: list[float] | None = None
+    """For tasks with ``return_levels`` n: the shares of episodes whose return reached 1..n
+    (Kitchen: p1-p4, at least 1, 2, 3, 4 tasks completed); None otherwise."""
+    episode_returns: list[float] = field(default_factory=list)
     # Not serialised: per-episode data for plots.
     episode_lengths: list[int] = field(default_factory=list, repr=False)
     episode_success: list[bool] = field(default_factory=list, repr=False)
@@ -335,6 +339,7 @@ def _evaluate_one(
         probe = gym.make(env_id, **env_kwargs)
         task = vfp_envs.task_of(probe)
         num_modes, modes_need_success = int(task.num_modes or 0), bool(task.modes_need_success)
+        levels = int(getattr(task, "return_levels", 0) or 0)
         probe.close()
         torch.manual_seed(seed)
         rollouts = _rollouts(
@@ -363,6 +368,8 @@ def _evaluate_one(
     if policy_obj is not None:
         lat_med, lat_p95 = measure_latency(policy_obj, rollouts[0]["obs"][0])
     k = int(sum(successes))
+    returns = [float(r["return"]) for r in rollouts]
+    shares = [float(np.mean([x >= j for x in returns])) for j in range(1, levels + 1)]
     return EvalResult(
         env_id=env_id,
         policy=label,
@@ -389,6 +396,8 @@ def _evaluate_one(
         episode_modes=modes,
         trajectories=[r["obs"] for r in rollouts],
         chosen_experts=[r["experts"] for r in rollouts],
+        return_shares=shares or None,
+        episode_returns=returns,
     )
 
 
@@ -495,4 +504,10 @@ def combine_seeds(results: Sequence[EvalResult], name: str | None = None) -> Eva
         episode_modes=[x for r in results for x in r.episode_modes],
         trajectories=[x for r in results for x in r.trajectories],
         chosen_experts=[x for r in results for x in r.chosen_experts],
+        return_shares=(
+            np.mean([r.return_shares for r in results], axis=0).tolist()
+            if all(r.return_shares for r in results)
+            else None
+        ),
+        episode_returns=[x for r in results for x in r.episode_returns],
     )

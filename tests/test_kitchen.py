@@ -397,6 +397,7 @@ def test_probe_hands_over_after_the_experts_tasks_and_names_the_failure_phase(tm
 
 def test_evaluation_starts_from_perturbed_starts_when_asked():
     from evaluation import evaluate
+    from evaluation.compare import format_table
 
     env = gym.make("vfp/Kitchen-v1")
     nominal, _ = env.reset(seed=7)
@@ -406,3 +407,7 @@ def test_evaluation_starts_from_perturbed_starts_when_asked():
                       reset_options={"perturb": 1.0}, progress=False)  # fmt: skip
     np.testing.assert_array_equal(result.trajectories[0][0], perturbed)
     assert not np.array_equal(perturbed, nominal) and result.success_rate == 1.0
+    # DP's Kitchen table: the share of episodes completing at least 1, 2, 3, 4 tasks.
+    assert result.return_shares == [1.0, 1.0, 1.0, 1.0] and result.episode_returns == [4.0]
+    table = format_table({"expert": result}, "tasks / episode")
+    assert "| p1 / p2 / p3 / p4 |" in table and "| 1.00 / 1.00 / 1.00 / 1.00 |" in table

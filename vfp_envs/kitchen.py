@@ -244,6 +244,8 @@ class KitchenEnv(ActionNoise, MultiModalTask, gym.Env):
     mode_names = TASKS
     #: What an episode's return counts (``vfp compare`` reports its mean, the paper's column).
     return_label = "tasks / episode"
+    #: Evaluations report p1-p4: the share of episodes completing at least 1, 2, 3, 4 tasks.
+    return_levels = SUCCESS_TASKS
     #: The evaluator's mode statistics (entropy over the first task) count every episode that
     #: completed a task, not only successful ones (a first task is a choice made either way).
     modes_need_success = False

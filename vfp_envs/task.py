@@ -106,14 +106,18 @@ class MultiModalTask:
     Class attributes: ``num_modes`` / ``mode_names`` (the behaviour modes ``info["mode"]``
     labels), ``modes_need_success`` (whether a rollout's mode counts only when it succeeds;
     Kitchen's mode, the first task, counts either way), ``return_label`` (what an episode's
-    summed reward counts, e.g. ``"tasks / episode"``; None when the return is not reported) and
-    ``task_spec``. The hook methods return None when a task does not answer them.
+    summed reward counts, e.g. ``"tasks / episode"``; None when the return is not reported),
+    ``return_levels`` (when the return counts sub-tasks, the most that count: evaluations then
+    report the share of episodes whose return reaches 1, 2, ... of them, Diffusion Policy's
+    Kitchen p1-p4; 0: not reported) and ``task_spec``. The hook methods return None when a task
+    does not answer them.
     """
 
     num_modes: int = 0
     mode_names: tuple[str, ...] = ()
     modes_need_success: bool = True
     return_label: str | None = None
+    return_levels: int = 0
     task_spec: ClassVar[TaskSpec] = TaskSpec()
 
     def close_at_exit(self) -> None:
