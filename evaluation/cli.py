@@ -179,6 +179,7 @@ def cmd_probe(args: argparse.Namespace) -> int:
         seed=args.seed,
         env_kwargs=_env_kwargs(args.env_kwargs),
         dataset_id=args.dataset,
+        max_episode_steps=args.max_steps,
     )
     print(format_probe(report))
     out = args.out or Path(args.checkpoint) / "probe.json"
@@ -362,6 +363,7 @@ def build_parser() -> argparse.ArgumentParser:
     pr.add_argument("--seed", type=int, default=10_000)
     pr.add_argument("--dataset", default=None, help="Minari id: also off-support distances")
     pr.add_argument("--n-action-steps", type=int, default=None, help=N_ACT_HELP)
+    pr.add_argument("--max-steps", type=int, default=None, help="time limit (default: the env's)")
     _add_env_kwargs(pr)
     pr.add_argument("--out", type=Path, default=None, help="JSON path (default CKPT/probe.json)")
     pr.set_defaults(func=cmd_probe)

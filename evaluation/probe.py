@@ -83,11 +83,14 @@ def probe(
     env_kwargs: dict[str, Any] | None = None,
     dataset_id: str | None = None,
     progress: bool = True,
+    max_episode_steps: int | None = None,
 ) -> dict[str, Any]:
     """Hand-over probes and failure phases of ``policy`` (a Policy or a checkpoint directory)
     on ``env_id``; with ``dataset_id``, off-support distances too. Episode ``j`` of every
     hand-over level starts from ``reset(seed=seed + j)`` with the expert's draws seeded from
-    ``seed + j``, so the levels share their starts and the expert's task orders. Returns
+    ``seed + j``, so the levels share their starts and the expert's task orders.
+    ``max_episode_steps`` replaces the env's time limit (a policy that is slow rather than
+    stuck completes more tasks with a longer one). Returns
     ``{"levels": [{"handover", "episodes", "tasks_per_episode", "policy_tasks_per_episode",
     "success", "expert_failed", "phases", "phase_tasks", "off_support"}, ...],
     "demo_support": float | None}``."""
@@ -109,7 +112,8 @@ def probe(
     tree, demo_support = (None, None)
     if dataset_id is not None:
         tree, demo_support = _support_index(dataset_id, normalize)
-    env = gym.make(env_id, **env_kwargs)
+    limit = {} if max_episode_steps is None else {"max_episode_steps": max_episode_steps}
+    env = gym.make(env_id, **limit, **env_kwargs)
     raw = env.unwrapped
     phases_known = hasattr(raw, "task_distances") and hasattr(raw, "hand_to_sites")
     controller = ActionChunkController(policy, num_envs=1, seed=seed)
@@ -179,7 +183,13 @@ def probe(
             }
         )
     env.close()
-    return {"env_id": env_id, "seed": seed, "levels": levels, "demo_support": demo_support}
+    return {
+        "env_id": env_id,
+        "seed": seed,
+        "max_episode_steps": env.spec.max_episode_steps,
+        "levels": levels,
+        "demo_support": demo_support,
+    }
 
 
 def format_probe(report: dict[str, Any]) -> str:

@@ -381,7 +381,8 @@ def test_probe_hands_over_after_the_experts_tasks_and_names_the_failure_phase(tm
     train_policy("dp", dataset_id, out, steps=2, overrides={"mlp_width": 16, "mlp_depth": 1},
                  progress=False)  # fmt: skip
     report = probe(out, "vfp/Kitchen-v1", handovers=(0, 1), n_episodes=1, env_kwargs=two,
-                   dataset_id=dataset_id, progress=False)  # fmt: skip
+                   dataset_id=dataset_id, progress=False, max_episode_steps=150)  # fmt: skip
+    assert report["max_episode_steps"] == 150
     alone, after_one = report["levels"]
     # The expert's first task counts for the episode, not for the policy.
     assert after_one["tasks_per_episode"] - after_one["policy_tasks_per_episode"] == 1.0

@@ -453,6 +453,7 @@ class KitchenV1Env(KitchenEnv):
         expert="demos.experts.kitchen:KitchenV1Expert",
         dataset_name="kitchen",
         demo_env_kwargs={"action_type": "joint_position", "action_noise": DART_NOISE},
+        protocol="kitchen",
     )
 
     def __init__(self, *args: Any, action_type: str = "joint_position", **kwargs: Any) -> None:
