@@ -6,6 +6,7 @@
 
 from __future__ import annotations
 
+from demos.ambiguity import AmbiguityReport, ambiguity, plot_ambiguity
 from demos.dataset import SequenceDataset, load_minari
 from demos.experts import AvoidingExpert, ScriptedExpert, expert_class, make_expert
 from demos.rollout import Episode, run_expert_episode
@@ -20,11 +21,13 @@ from demos.writer import (
 )
 
 __all__ = [
+    "AmbiguityReport",
     "AvoidingExpert",
     "Episode",
     "GenerationSummary",
     "ScriptedExpert",
     "SequenceDataset",
+    "ambiguity",
     "dataset_path",
     "datasets_root",
     "default_dataset_id",
@@ -33,6 +36,7 @@ __all__ = [
     "generate_dataset",
     "load_minari",
     "make_expert",
+    "plot_ambiguity",
     "run_expert_episode",
     "write_dataset",
 ]

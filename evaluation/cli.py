@@ -56,6 +56,26 @@ def cmd_demos_plot(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_demos_ambiguity(args: argparse.Namespace) -> int:
+    import demos
+
+    given = {
+        "k": args.k, "horizon": args.horizon, "n_obs_steps": args.n_obs_steps,
+        "threshold": args.threshold,
+    }  # fmt: skip
+    report = demos.ambiguity(
+        args.dataset_id,
+        actions="absolute" if args.absolute_actions else "delta",
+        **{key: value for key, value in given.items() if value is not None},
+    )
+    print(report.format())
+    if args.json is not None:
+        print(f"wrote {report.save_json(args.json)}")
+    if args.plot is not None:
+        print(f"wrote {demos.plot_ambiguity(report, args.plot)}")
+    return 0
+
+
 def cmd_demos_video(args: argparse.Namespace) -> int:
     from evaluation.evaluate import ExpertAgent
     from evaluation.video import record_video
@@ -312,6 +332,32 @@ def build_parser() -> argparse.ArgumentParser:
     pl.add_argument("--out", type=Path, default=None)
     pl.add_argument("--max-episodes", type=int, default=None)
     pl.set_defaults(func=cmd_demos_plot)
+    am = demos_sub.add_parser(
+        "ambiguity", help="how multi-modal a dataset is, and where: the averaging gap per state"
+    )
+    am.add_argument("dataset_id", help="Minari dataset id (flat Box observations and actions)")
+    am.add_argument(
+        "--json", type=Path, default=None, metavar="PATH", help="write the per-dataset numbers here"
+    )
+    am.add_argument(
+        "--plot", type=Path, default=None, metavar="PNG", help="PNG of the gap per state"
+    )
+    am.add_argument("--k", type=int, default=None, help="neighbour demos per state (default 8)")
+    am.add_argument(
+        "--horizon", type=int, default=None, metavar="H", help="chunk length (default 16)"
+    )
+    am.add_argument(
+        "--n-obs-steps", type=int, default=None, metavar="N", help="observations (default 2)"
+    )
+    am.add_argument(
+        "--threshold", type=float, default=None,
+        help="gap / chunk motion above which a state counts as ambiguous (default 0.25)",
+    )  # fmt: skip
+    am.add_argument(
+        "--absolute-actions", action="store_true",
+        help="the actions are target positions, not displacements (sets the motion measure)",
+    )  # fmt: skip
+    am.set_defaults(func=cmd_demos_ambiguity)
     v = demos_sub.add_parser("video", help="mp4 of scripted demo episodes of any env")
     v.add_argument("env_id", help="e.g. vfp/Kitchen-v0")
     v.add_argument("--episodes", type=int, default=3, help="episodes, one after the other")
@@ -382,7 +428,8 @@ def build_parser() -> argparse.ArgumentParser:
     )
     c.add_argument(
         "--protocol", default=None,
-        help="quickstart | paper | metaworld (default: the task's; metaworld for Meta-World)",
+        help="quickstart | paper | metaworld | kitchen (default: the task's: kitchen for "
+        "vfp/Kitchen-v1, metaworld for Meta-World)",
     )  # fmt: skip
     c.add_argument("--train-seeds", type=int, default=None)
     c.add_argument("--train-steps", type=int, default=None)
