@@ -127,7 +127,8 @@ def test_kitchen_compare_reports_tasks_per_episode(tmp_path, capsys):
         "--episodes", "1", "--out", str(out), "--dataset", dataset,
     ])  # fmt: skip
     assert rc == 0
-    assert "| policy | NFE | success | tasks / episode | entropy |" in capsys.readouterr().out
+    table = capsys.readouterr().out
+    assert "| policy | NFE | success | tasks / episode | p1 / p2 / p3 / p4 | entropy |" in table
     result = json.loads((out / "results.json").read_text())["policies"]["vfp"]
     assert result["n_episodes"] == 1 and len(result["mode_counts"]) == 7
     assert result["reward_mean"] >= 0

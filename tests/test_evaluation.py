@@ -105,7 +105,7 @@ def test_env_error_marks_episode_failed_and_is_reported(monkeypatch):
         vector_kwargs={"autoreset_mode": gym.vector.AutoresetMode.DISABLED},
         wrappers=[_ErrorGuard],
     )
-    rollouts = _rollouts(env, ZeroAgent(), 4, 0, 1, False, "zero")
+    rollouts = _rollouts(env, ZeroAgent(), 4, 0, 1, False, "zero", {})
     env.close()
     assert [r["success"] for r in rollouts] == [True, True, False, True]
     assert "simulated MuJoCo instability" in rollouts[2]["error"]

@@ -7,6 +7,7 @@ import pytest
 
 import demos
 import vfp_envs
+from policies.protocols import get_protocol
 from vfp_envs import MultiModalTask, TaskSpec
 
 
@@ -38,6 +39,10 @@ def test_task_defaults_are_read_from_the_task():
         "vfp/metaworld-hammer/scripted-v0"
     )
     assert vfp_envs.task_spec("vfp/MetaWorld-v0").protocol == "metaworld"
+    kitchen = get_protocol(vfp_envs.task_spec("vfp/Kitchen-v1").protocol)
+    assert kitchen.name == "kitchen"  # v0 keeps the quickstart's budget
+    assert vfp_envs.task_spec("vfp/Kitchen-v0").protocol == "quickstart"
+    assert kitchen.n_eval_episodes == 100 and kitchen.steps_for("dp") > kitchen.steps_for("vfp")
 
 
 def test_a_plain_gymnasium_env_answers_with_the_defaults():
