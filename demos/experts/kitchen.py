@@ -20,7 +20,7 @@ from vfp_envs.kitchen import (
     kitchen_model_path,
 )
 
-# --- controller (see shared/notes/kitchen-facts.md) ---------------------------------------------
+# --- controller ---------------------------------------------------------------------------------
 #: Largest joint displacement one action can command: clip(2 a) * dt = 0.16 rad.
 STEP_RAD = 0.16
 #: Tracking gain: the position servos cover about half a commanded displacement per step.
