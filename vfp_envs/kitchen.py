@@ -74,24 +74,23 @@ MAX_NOISE = {"joint_velocity": 1.0, "joint_position": MAX_JOINT_STEP}
 DART_NOISE = 0.012
 
 
+def _check_mode(name: str, value: str, valid: tuple[str, ...], kind: str) -> str:
+    """``value`` itself, or ``ValueError`` naming the argument and listing the valid modes."""
+    if value not in valid:
+        raise ValueError(
+            f"{name}={value!r} is not a Kitchen {kind} mode; expected one of {list(valid)}"
+        )
+    return value
+
+
 def check_action_type(action_type: str) -> str:
     """``action_type`` itself, or ``ValueError`` listing the Kitchen action modes."""
-    if action_type not in ACTION_TYPES:
-        raise ValueError(
-            f"action_type={action_type!r} is not a Kitchen action mode; expected one of "
-            f"{list(ACTION_TYPES)}"
-        )
-    return action_type
+    return _check_mode("action_type", action_type, ACTION_TYPES, "action")
 
 
 def check_obs_type(obs_type: str) -> str:
     """``obs_type`` itself, or ``ValueError`` listing the Kitchen observation modes."""
-    if obs_type not in OBS_TYPES:
-        raise ValueError(
-            f"obs_type={obs_type!r} is not a Kitchen observation mode; expected one of "
-            f"{list(OBS_TYPES)}"
-        )
-    return obs_type
+    return _check_mode("obs_type", obs_type, OBS_TYPES, "observation")
 
 
 #: The site each task's object is handled at (the expert's grasp / push reference), for
