@@ -16,7 +16,11 @@ they regress, padded at episode ends by repeating the first / last step. Per sta
    One window per episode keeps a slow demonstration from filling the neighbourhood with its own
    consecutive steps: the neighbourhood is the ``k`` demonstrations that pass closest.
 2. **Chunk distance** ``d(a, b) = mean_t ||a_t - b_t||``: the Euclidean norm per step, averaged
-   over the chunk's ``horizon`` steps, in the env's action units.
+   over the chunk's ``horizon`` steps, in the env's action units. With ``actions="absolute"``
+   (target positions) every chunk is first taken relative to its own first action, ``a_t -
+   a_0``: neighbours start from slightly different states, and targets carry that difference
+   whole where displacements do not. The price: two modes whose targets differ by a constant
+   offset from the first step on, and move alike, read as one.
 3. **Local modes**: single-linkage clusters of the ``k`` neighbour chunks under ``d``, cut at
    ``tau = max(SPREAD_FACTOR * s, MIN_SEPARATION * m)``, where ``s`` is the median over the
    chunks of the distance to their nearest other chunk (how far apart noise alone puts chunks of
@@ -35,6 +39,12 @@ they regress, padded at episode ends by repeating the first / last step. Per sta
    ``f = g / max(m, MOTION_FLOOR * median_states(m))``, so states where the demos stand still do
    not divide by zero. Two equally likely modes that move in opposite directions give
    ``f = 1``; two diagonals 90 degrees apart ``f = 0.71``.
+
+The neighbour search is exact: squared distances to every window by blocks of matrix products
+(a KD-tree degrades to a slower brute force in the tens of dimensions that two stacked
+observations reach), the nearest window per other episode by a segmented minimum. Its cost
+grows with (states analysed) x (all states), so larger datasets are analysed on a uniform draw
+of ``max_states`` states (20,000 by default) whose neighbours are searched among all states.
 
 Per dataset: the **score** is the share of states with ``f > threshold`` (default 0.25: the
 averaged chunk is off the nearest demonstrated behaviour by more than a quarter of its motion),
@@ -66,7 +76,7 @@ from typing import Any
 import numpy as np
 from tqdm.auto import tqdm
 
-from demos.dataset import SequenceDataset, _flat_observation_key, load_minari
+from demos.dataset import SequenceDataset, _flat_observation_key, load_minari, min_max_scale
 
 __all__ = ["AmbiguityReport", "ambiguity", "plot_ambiguity"]
 
@@ -81,11 +91,13 @@ MIN_SEPARATION = 0.25
 MOTION_FLOOR = 0.1
 #: Default share-of-motion threshold of the score.
 DEFAULT_THRESHOLD = 0.25
+#: Default number of states analysed (drawn uniformly from larger datasets).
+DEFAULT_MAX_STATES = 20_000
 #: Action conventions the motion is measured in.
 ACTION_KINDS = ("delta", "absolute")
 
 _BATCH_ELEMENTS = 1 << 22  # floats per batch of pairwise chunk differences
-_QUERY_ELEMENTS = 1 << 23  # neighbour indices per tree query
+_BLOCK_ELEMENTS = 1 << 24  # squared distances per block of the neighbour search
 
 
 @dataclass(eq=False)
@@ -100,6 +112,8 @@ class AmbiguityReport:
         k, n_obs_steps, horizon, n_action_steps: neighbourhood size and windowing.
         threshold: gap fraction above which a state counts as ambiguous.
         actions: ``"delta"`` or ``"absolute"``, how the motion is measured.
+        range_eps: the normaliser's range epsilon the states were scaled with.
+        total_states: training windows in the dataset; ``n_states`` of them were analysed.
         score: share of states whose gap fraction exceeds ``threshold``.
         mean_gap: mean averaging gap, env action units per step.
         mean_fraction: mean gap fraction (gap over motion).
@@ -124,6 +138,8 @@ class AmbiguityReport:
     n_action_steps: int
     threshold: float
     actions: str
+    range_eps: float
+    total_states: int
     score: float
     mean_gap: float
     mean_fraction: float
@@ -144,7 +160,7 @@ class AmbiguityReport:
 
     @property
     def n_states(self) -> int:
-        """Number of states (training windows) analysed."""
+        """Number of states (training windows) analysed (``max_states`` of larger datasets)."""
         return len(self.gap)
 
     @property
@@ -159,12 +175,14 @@ class AmbiguityReport:
             "env_id": self.env_id,
             "n_episodes": self.n_episodes,
             "n_states": self.n_states,
+            "total_states": self.total_states,
             "k": self.k,
             "n_obs_steps": self.n_obs_steps,
             "horizon": self.horizon,
             "n_action_steps": self.n_action_steps,
             "threshold": self.threshold,
             "actions": self.actions,
+            "range_eps": self.range_eps,
             "score": self.score,
             "mean_gap": self.mean_gap,
             "mean_fraction": self.mean_fraction,
@@ -184,8 +202,8 @@ class AmbiguityReport:
         """A short table: the score and mean gap, per mode and per decision point."""
         lines = [
             f"ambiguity of {self.dataset_id} ({self.env_id or 'env unknown'}): "
-            f"{self.n_episodes} episodes, {self.n_states} states, k={self.k}, "
-            f"horizon={self.horizon}, n_obs_steps={self.n_obs_steps}",
+            f"{self.n_episodes} episodes, {self.n_states} of {self.total_states} states, "
+            f"k={self.k}, horizon={self.horizon}, n_obs_steps={self.n_obs_steps}",
             f"score {self.score:.3f} (share of states whose averaging gap exceeds "
             f"{self.threshold:g} of the chunk's motion)",
             f"mean gap {self.mean_gap:.4g} (action units per step), mean gap/motion "
@@ -214,6 +232,9 @@ def ambiguity(
     n_action_steps: int | None = None,
     threshold: float = DEFAULT_THRESHOLD,
     actions: str = "delta",
+    range_eps: float = 1e-6,
+    max_states: int | None = DEFAULT_MAX_STATES,
+    seed: int = 0,
     progress: bool = True,
 ) -> AmbiguityReport:
     """Per-state averaging gap and local mode count of a Minari dataset; see the module docstring.
@@ -229,9 +250,19 @@ def ambiguity(
         threshold: gap fraction above which a state counts as ambiguous (the score).
         actions: ``"delta"`` (actions are displacements / velocities) or ``"absolute"`` (target
             positions); sets how a chunk's motion is measured.
-        progress: show a progress bar over the batches of states.
+        range_eps: the normaliser's ``range_eps`` (``PolicyConfig.range_eps``), so that the
+            distances between states are the ones the policies see.
+        max_states: analyse at most this many states, drawn uniformly without replacement
+            (their neighbours are still searched among all states); None analyses every state.
+            The score's standard error at 20,000 states is below 0.004.
+        seed: seed of that draw.
+        progress: show progress bars over the neighbour search and the gaps.
     """
     _check_arguments(n_obs_steps, horizon, k, n_action_steps, threshold, actions)
+    if max_states is not None and (isinstance(max_states, bool) or max_states < 1):
+        raise ValueError(f"max_states={max_states!r}; expected an integer >= 1 or None")
+    if not (math.isfinite(range_eps) and range_eps > 0):
+        raise ValueError(f"range_eps={range_eps!r}; expected a positive number")
     data = load_minari(dataset_id)
     _check_spaces(dataset_id, data)
     env_id, task, env = _task(data)
@@ -247,17 +278,22 @@ def ambiguity(
                 f"neighbours come from other episodes, so k must be at most {n_episodes - 1}"
             )
         batch = windows.get_batch(np.arange(len(windows)))
-        states = _normalised_states(batch["obs"], windows.stats)
+        states = _normalised_states(batch["obs"], windows.stats, range_eps)
         chunks = batch["action"]
-        neighbours = _neighbours(states, windows.window_episode, k)
+        query = np.arange(len(windows))
+        if max_states is not None and max_states < len(query):
+            query = np.sort(np.random.default_rng(seed).choice(query, max_states, replace=False))
+        neighbours = _neighbours(states, windows.window_episode, query, k, progress)
         motion = _motion(chunks, actions)[neighbours].mean(axis=1)
         floor = MOTION_FLOOR * float(np.median(motion))
         scale = np.maximum(motion, floor if floor > 0 else np.finfo(float).tiny)
+        if actions == "absolute":  # compare where the chunks go, not where they start
+            chunks = chunks - chunks[:, :1]
         gap, local_modes = _gaps(chunks, neighbours, scale, progress)
         fraction = gap / scale
 
-        current = batch["obs"][:, -1]
-        modes = windows.window_mode
+        current = batch["obs"][query, -1]
+        modes = windows.window_mode[query]
         mode_names = tuple(getattr(task, "mode_names", ()) or ())
         per_mode = {}
         for mode in np.unique(modes[modes >= 0]).tolist():
@@ -279,6 +315,8 @@ def ambiguity(
         n_action_steps=n_action_steps,
         threshold=float(threshold),
         actions=actions,
+        range_eps=float(range_eps),
+        total_states=len(windows),
         score=overall["score"],
         mean_gap=overall["mean_gap"],
         mean_fraction=overall["mean_fraction"],
@@ -289,8 +327,8 @@ def ambiguity(
         fraction=fraction,
         local_modes=local_modes,
         motion=motion,
-        window_episode=windows.window_episode,
-        window_start=windows.window_start,
+        window_episode=windows.window_episode[query],
+        window_start=windows.window_start[query],
         window_mode=modes,
         state=current,
         episode_lengths=windows.episode_lengths,
@@ -357,12 +395,11 @@ def _task(data):
     return spec.id, vfp_envs.task_of(env), env
 
 
-def _normalised_states(obs: np.ndarray, stats: dict) -> np.ndarray:
+def _normalised_states(obs: np.ndarray, stats: dict, range_eps: float) -> np.ndarray:
     """Observation windows ``[N, n_obs_steps, obs_dim]`` flattened and scaled per dimension as
-    ``policies.Normalizer`` scales them (``2 / (max - min)``; 1 for a dimension constant in the
-    data). Its offset does not change distances, so it is left out (and with it torch)."""
-    span = (stats["obs"]["max"] - stats["obs"]["min"]).astype(np.float64)
-    scale = np.where(span < 1e-6, 1.0, 2.0 / np.maximum(span, 1e-6))
+    ``policies.Normalizer`` scales them (:func:`~demos.dataset.min_max_scale`). The offset does
+    not change distances, so it is left out."""
+    scale, _ = min_max_scale(stats["obs"]["min"], stats["obs"]["max"], range_eps)
     return (obs.astype(np.float64) * scale).reshape(len(obs), -1)
 
 
@@ -373,46 +410,40 @@ def _motion(chunks: np.ndarray, actions: str) -> np.ndarray:
     return np.linalg.norm(chunks - ref, axis=-1).mean(axis=-1)
 
 
-def _neighbours(states: np.ndarray, episode: np.ndarray, k: int) -> np.ndarray:
-    """Indices ``[N, k]`` of each state's nearest window in each of its ``k`` nearest other
-    episodes, nearest first. The tree is asked for more windows than needed and the states
-    whose answer holds fewer than ``k`` other episodes are asked again with four times as many
-    (a slow episode, or one far from the others, has many of its own windows nearest)."""
-    from scipy.spatial import cKDTree
+def _neighbours(
+    states: np.ndarray, episode: np.ndarray, query: np.ndarray, k: int, progress: bool
+) -> np.ndarray:
+    """Indices ``[len(query), k]`` of each queried state's nearest window in each of its ``k``
+    nearest other episodes, nearest episode first.
 
-    tree = cKDTree(states)
+    Exact, by brute force in blocks of queries: squared distances to every window through one
+    matrix product per block, the nearest window per episode by a segmented minimum over the
+    episode's windows (contiguous: ``SequenceDataset`` builds them episode by episode), which
+    gives one window per episode directly. Float64 throughout: in float32 the expanded
+    ``|x|^2 - 2 x.y + |y|^2`` loses the small distances that rank the nearest windows."""
     n = len(states)
-    out = np.empty((n, k), dtype=np.int64)
-    todo = np.arange(n)
-    ask = min(n, 4 * k + 8)
-    while len(todo):
-        rows = max(1, _QUERY_ELEMENTS // ask)  # bounds the memory of one query
-        short = []
-        for lo in range(0, len(todo), rows):
-            part = todo[lo : lo + rows]
-            _, idx = tree.query(states[part], k=ask)
-            idx = np.asarray(idx).reshape(len(part), ask)
-            ep = episode[idx]
-            keep = _first_of_each(ep) & (ep != episode[part, None])
-            enough = keep.sum(axis=1) >= k
-            take = keep[enough] & (np.cumsum(keep[enough], axis=1) <= k)
-            out[part[enough]] = idx[enough][take].reshape(-1, k)
-            short.append(part[~enough])
-        todo = np.concatenate(short)
-        if len(todo) and ask == n:
-            raise RuntimeError("fewer other episodes than k; checked before the search")
-        ask = min(n, 4 * ask)
-    return out
-
-
-def _first_of_each(labels: np.ndarray) -> np.ndarray:
-    """Per row, True at the first occurrence of each label (rows are sorted by distance)."""
-    order = np.argsort(labels, axis=1, kind="stable")
-    ranked = np.take_along_axis(labels, order, axis=1)
-    first = np.ones_like(ranked, dtype=bool)
-    first[:, 1:] = ranked[:, 1:] != ranked[:, :-1]
-    out = np.empty_like(first)
-    np.put_along_axis(out, order, first, axis=1)
+    starts = np.flatnonzero(np.r_[True, episode[1:] != episode[:-1]])
+    lengths = np.diff(np.r_[starts, n])
+    block_of = np.cumsum(np.r_[False, episode[1:] != episode[:-1]])  # window -> episode block
+    offsets = np.arange(lengths.max())
+    x = states.astype(np.float64)
+    norms = np.einsum("ij,ij->i", x, x)
+    rows = max(1, _BLOCK_ELEMENTS // n)  # bounds the memory of one block of distances
+    out = np.empty((len(query), k), dtype=np.int64)
+    blocks = range(0, len(query), rows)
+    for lo in tqdm(blocks, desc="neighbours", unit="block", disable=not progress):
+        q = query[lo : lo + rows]
+        d = norms[q, None] - 2.0 * (x[q] @ x.T) + norms[None]  # [r, n] squared distances
+        per_episode = np.minimum.reduceat(d, starts, axis=1)  # [r, episodes]
+        per_episode[np.arange(len(q)), block_of[q]] = np.inf  # never the state's own episode
+        near = np.argpartition(per_episode, k - 1, axis=1)[:, :k]
+        order = np.argsort(np.take_along_axis(per_episode, near, axis=1), axis=1, kind="stable")
+        near = np.take_along_axis(near, order, axis=1)  # [r, k] episode blocks, nearest first
+        cols = starts[near][..., None] + offsets  # [r, k, longest episode]
+        inside = offsets < lengths[near][..., None]
+        flat = np.minimum(cols, n - 1).reshape(len(q), -1)
+        within = np.where(inside, np.take_along_axis(d, flat, axis=1).reshape(cols.shape), np.inf)
+        out[lo : lo + rows] = starts[near] + within.argmin(axis=-1)
     return out
 
 
@@ -491,8 +522,8 @@ def _per_decision_point(task, current, modes, gap, fraction, local_modes, thresh
 def plot_ambiguity(report: AmbiguityReport, path: str | Path) -> Path:
     """PNG of where a dataset is ambiguous. Planar tasks (those with ``map_geometry()``): the
     workspace with every state coloured by its gap fraction, the demos drawn thinly beneath.
-    Other datasets: the gap fraction along normalised episode time, one thin line per episode
-    and their mean. Returns the path written."""
+    Other datasets: the gap fraction along normalised episode time (40 bins), its mean and
+    interquartile band over the states. Returns the path written."""
     import matplotlib
 
     matplotlib.use("Agg")  # headless; never opens a window
@@ -505,10 +536,10 @@ def plot_ambiguity(report: AmbiguityReport, path: str | Path) -> Path:
         f"(gap > {report.threshold:g} of motion), k={report.k}, H={report.horizon}"
     )
     shown = np.clip(report.fraction, 0.0, 1.0)
-    order = np.lexsort((report.window_start, report.window_episode))
-    episodes = np.split(order, np.flatnonzero(np.diff(report.window_episode[order])) + 1)
     geometry = report.geometry
     if geometry is not None and "xy_slice" in geometry:
+        order = np.lexsort((report.window_start, report.window_episode))
+        episodes = np.split(order, np.flatnonzero(np.diff(report.window_episode[order])) + 1)
         lo, hi = geometry["xy_slice"]
         xy = report.state[:, lo:hi]
         fig, ax = plt.subplots(figsize=(5.2, 5.2))
@@ -523,14 +554,15 @@ def plot_ambiguity(report: AmbiguityReport, path: str | Path) -> Path:
         fig, ax = plt.subplots(figsize=(6.4, 3.8))
         lengths = report.episode_lengths[report.window_episode]
         step = np.clip(report.window_start + report.n_obs_steps - 1, 0, lengths - 1)
-        time = step / np.maximum(lengths - 1, 1)
-        for rows in episodes:
-            ax.plot(time[rows], shown[rows], color="0.6", lw=0.4, alpha=0.5)
-        bins = np.minimum((time * 40).astype(int), 39)
-        counts = np.bincount(bins, minlength=40)
-        mean = np.bincount(bins, weights=shown, minlength=40) / np.maximum(counts, 1)
-        centres = (np.arange(40) + 0.5) / 40
-        ax.plot(centres[counts > 0], mean[counts > 0], color="C3", lw=2, label="mean")
+        bins = np.minimum((step / np.maximum(lengths - 1, 1) * 40).astype(int), 39)
+        centres, rows = (np.arange(40) + 0.5) / 40, [shown[bins == b] for b in range(40)]
+        seen = np.array([len(r) > 0 for r in rows])
+        quartiles = np.array([np.percentile(r, (25, 75)) for r in rows if len(r)])
+        ax.fill_between(
+            centres[seen], quartiles[:, 0], quartiles[:, 1], color="C3", alpha=0.2,
+            lw=0, label="25-75% of states",
+        )  # fmt: skip
+        ax.plot(centres[seen], [r.mean() for r in rows if len(r)], color="C3", lw=2, label="mean")
         ax.axhline(report.threshold, color="k", lw=0.8, ls="--", label="threshold")
         ax.set_xlabel("normalised episode time")
         ax.set_ylabel("averaging gap / chunk motion")

@@ -23,6 +23,24 @@ def load_minari(dataset_id: str):
     return minari.load_dataset(dataset_id)
 
 
+def min_max_scale(
+    lo: np.ndarray, hi: np.ndarray, range_eps: float = 1e-6
+) -> tuple[np.ndarray, np.ndarray]:
+    """``(scale, offset)`` mapping ``[lo, hi]`` to [-1, 1] per dimension: ``x_n = scale * x +
+    offset``, float32. A range below 1e-6 is constant (scale 1, mapped to 0); one below
+    ``range_eps`` is scaled by ``2 / range_eps`` about its midpoint. ``policies.Normalizer`` and
+    the ambiguity analysis both scale this way."""
+    lo, hi = np.asarray(lo, dtype=np.float32), np.asarray(hi, dtype=np.float32)
+    span = hi - lo
+    constant = span < 1e-6
+    narrow = ~constant & (span < range_eps)
+    scale = np.where(constant, np.float32(1.0), np.float32(2.0) / np.maximum(span, 1e-6))
+    scale = np.where(narrow, np.float32(2.0 / range_eps), scale).astype(np.float32)
+    offset = np.where(constant, -lo, np.float32(-1.0) - scale * lo)
+    offset = np.where(narrow, -scale * (lo + hi) / 2, offset).astype(np.float32)
+    return scale, offset
+
+
 class SequenceDataset:
     """Fixed-length training windows over demonstrations, padded at episode edges.
 

@@ -61,8 +61,10 @@ def cmd_demos_ambiguity(args: argparse.Namespace) -> int:
 
     given = {
         "k": args.k, "horizon": args.horizon, "n_obs_steps": args.n_obs_steps,
-        "threshold": args.threshold,
+        "threshold": args.threshold, "range_eps": args.range_eps,
     }  # fmt: skip
+    if args.max_states is not None:
+        given["max_states"] = args.max_states or None
     report = demos.ambiguity(
         args.dataset_id,
         actions="absolute" if args.absolute_actions else "delta",
@@ -356,6 +358,14 @@ def build_parser() -> argparse.ArgumentParser:
     am.add_argument(
         "--absolute-actions", action="store_true",
         help="the actions are target positions, not displacements (sets the motion measure)",
+    )  # fmt: skip
+    am.add_argument(
+        "--max-states", type=int, default=None, metavar="N",
+        help="analyse N states drawn uniformly (default 20000; 0: every state)",
+    )  # fmt: skip
+    am.add_argument(
+        "--range-eps", type=float, default=None,
+        help="the normaliser's range epsilon (default 1e-6, the policies' default)",
     )  # fmt: skip
     am.set_defaults(func=cmd_demos_ambiguity)
     v = demos_sub.add_parser("video", help="mp4 of scripted demo episodes of any env")

@@ -31,6 +31,7 @@ import torch
 from safetensors.torch import save_file
 from torch import Tensor, nn
 
+from demos.dataset import min_max_scale
 from policies.common.io import atomic_write_dir, cpu_state_dict, read_safetensors
 from policies.common.nets import build_backbone
 
@@ -261,13 +262,9 @@ class Normalizer(nn.Module):
                 )
             if not (torch.isfinite(lo).all() and torch.isfinite(hi).all()) or (lo > hi).any():
                 raise ValueError(f"stats[{key!r}] must be finite with min <= max")
-            span = hi - lo
-            constant = span < 1e-6
-            narrow = ~constant & (span < self.range_eps)
-            scale = torch.where(constant, torch.ones_like(span), 2.0 / span.clamp_min(1e-6))
-            scale = torch.where(narrow, torch.full_like(span, 2.0 / self.range_eps), scale)
-            offset = torch.where(constant, -lo, -1.0 - scale * lo)
-            offset = torch.where(narrow, -scale * (lo + hi) / 2, offset)
+            scale, offset = map(
+                torch.as_tensor, min_max_scale(lo.numpy(), hi.numpy(), self.range_eps)
+            )
             for name, value in (("min", lo), ("max", hi), ("scale", scale), ("offset", offset)):
                 getattr(self, f"{key}_{name}").copy_(value)
         self.fitted.fill_(True)

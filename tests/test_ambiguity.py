@@ -102,6 +102,49 @@ def test_two_chunks_per_state_score_their_known_value(tmp_path):
     assert demos.plot_ambiguity(report, tmp_path / "fork.png").stat().st_size > 1000
 
 
+def test_neighbours_are_the_nearest_window_of_each_nearest_other_episode():
+    import sys
+
+    search = sys.modules["demos.ambiguity"]._neighbours
+    rng = np.random.default_rng(0)
+    lengths = rng.integers(3, 12, size=15)
+    episode = np.repeat(np.arange(15), lengths)
+    states = rng.standard_normal((len(episode), 5))
+    query = np.arange(0, len(episode), 3)
+    found = search(states, episode, query, 4, progress=False)
+    for q, row in zip(query, found, strict=True):
+        d = np.linalg.norm(states - states[q], axis=1)
+        best = {e: np.flatnonzero(episode == e)[d[episode == e].argmin()] for e in range(15)}
+        expected = sorted((i for e, i in best.items() if e != episode[q]), key=lambda i: d[i])
+        assert row.tolist() == expected[:4]
+
+
+def test_a_sample_of_states_estimates_the_whole_dataset(avoiding_dataset):
+    full = demos.ambiguity(avoiding_dataset, max_states=None, progress=False)
+    part = demos.ambiguity(avoiding_dataset, max_states=full.n_states // 3, progress=False)
+    assert (part.n_states, part.total_states) == (full.n_states // 3, full.n_states)
+    assert part.score == pytest.approx(full.score, abs=0.05)
+    assert part.to_dict()["total_states"] == full.n_states
+    again = demos.ambiguity(avoiding_dataset, max_states=full.n_states // 3, progress=False)
+    assert again.score == part.score  # the same seed draws the same states
+
+
+def test_absolute_targets_are_compared_by_where_they_go():
+    """Groups of four episodes, the groups 1 apart, each episode holding its own height while
+    x runs with the clock; the target is the next position. A state's neighbours are its own
+    group's three and one of the next group, which starts elsewhere, but every chunk goes the
+    same way: one mode. Compared as they are, the targets would be two clusters 1 apart."""
+    clock = np.arange(STEPS + 1, dtype=np.float32) / STEPS
+    observations, actions = [], []
+    for e in range(EPISODES):
+        height = e // 4 + 0.01 * (e % 4)
+        observations.append(np.stack([clock, np.full_like(clock, height)], axis=1))
+        actions.append(np.stack([clock[1:], np.full(STEPS, height)], axis=1))
+    dataset_id = _write("test/ambiguity/absolute-v0", observations, actions)
+    report = demos.ambiguity(dataset_id, horizon=HORIZON, k=4, actions="absolute", progress=False)
+    assert report.score == 0.0 and report.multimodal_share == 0.0
+
+
 def test_noise_within_one_mode_does_not_read_as_ambiguity():
     noisy = _fork("test/ambiguity/noise-v0", noise=0.3, split=False)
     report = demos.ambiguity(noisy, horizon=HORIZON, k=EPISODES - 1, progress=False)
@@ -186,6 +229,8 @@ def test_bad_arguments_name_the_value():
         ({"horizon": 0}, "horizon=0; expected an integer >= 1"),
         ({"k": EPISODES}, f"k must be at most {EPISODES - 1}"),
         ({"actions": "velocity"}, "actions='velocity'; expected one of delta, absolute"),
+        ({"max_states": 0}, "max_states=0; expected an integer >= 1 or None"),
+        ({"range_eps": -1.0}, "range_eps=-1.0; expected a positive number"),
     ):
         with pytest.raises(ValueError, match=message):
             demos.ambiguity(dataset_id, progress=False, **kwargs)
