@@ -8,13 +8,16 @@ Two measurements, for tasks whose return counts sub-tasks done (Kitchen: tasks p
   policy completes the remaining sub-tasks after a hand-over but not from the start, what
   fails is what comes first (the first choice, the first task); if it fails the same way from
   every ``k``, the failure is in the sub-tasks themselves.
-- **Failure phases** of every episode that ends without success, read from the simulator at
-  the end of the episode for envs that expose ``task_distances()`` and ``hand_to_sites()``
-  (Kitchen): *contact* - a remaining task's object moved towards its goal but did not get
-  there; *reached* - the hand came within ``REACH_M`` of a remaining task's site without moving
-  its object; *transit* - neither, split into *stalled* (the hand moved less than
-  ``STALL_M`` over the last ``STALL_STEPS`` steps) and *wandering*. The named task is the one
-  the phase refers to (the object moved most, or the nearest site).
+- **Failure phases** of every episode that ends without success, read from the simulator
+  for envs that expose ``task_distances()`` and ``hand_to_sites()`` (Kitchen). The episode's
+  *target* is the remaining task whose site the hand stayed nearest to over its last
+  ``DWELL_STEPS`` steps (median distance): what the policy was busy with when time ran out.
+  Its phase: *contact* - the target's object moved towards its goal but did not get there;
+  *reached* - the hand came within ``REACH_M`` of the target's site without moving its
+  object; *transit* - neither, split into *stalled* (the hand moved less than ``STALL_M`` over
+  the last ``STALL_STEPS`` steps) and *wandering*. Objects of other remaining tasks that moved
+  are counted apart as *bumped*: the hand brushes a lever on its way elsewhere (the light
+  switch beside the burners and the slide cabinet), which is not an attempt.
 - **Off-support distance**: each policy state's distance to the nearest demonstrated state
   (normalised observations, a KD-tree over the dataset) against the same distance for the
   demos' own states measured to *other* episodes; a policy that has left the demos' support
@@ -23,7 +26,7 @@ Two measurements, for tasks whose return counts sub-tasks done (Kitchen: tasks p
 
 from __future__ import annotations
 
-from collections import Counter
+from collections import Counter, defaultdict, deque
 from typing import Any
 
 import gymnasium as gym
@@ -37,23 +40,33 @@ REACH_M = 0.06
 #: Stalled: the hand moved less than STALL_M (m) over the last STALL_STEPS steps.
 STALL_M = 0.02
 STALL_STEPS = 50
+#: The target is the remaining task whose site the hand was nearest over this many last steps.
+DWELL_STEPS = 200
 #: The failure phases, in the order reports list them.
 PHASES = ("contact", "reached", "transit (stalled)", "transit (wandering)")
 
 
-def _phase(start: dict[str, float], end: dict[str, float], closest: dict[str, float], moved_m):
-    """The failure phase of one episode and the task it refers to (see the module docstring)."""
-    progress = {t: start[t] - end[t] for t in end}
-    task, gain = max(progress.items(), key=lambda kv: kv[1]) if progress else (None, 0.0)
-    if task is not None and gain > MOVED:
-        return "contact", task
-    if closest:
-        near, dist = min(closest.items(), key=lambda kv: kv[1])
-        if dist < REACH_M:
-            return "reached", near
+def _phase(
+    start: dict[str, float],
+    end: dict[str, float],
+    closest: dict[str, float],
+    dwell: dict[str, float],
+    moved_m: float | None,
+) -> tuple[str, str | None, list[str]]:
+    """``(phase, target task, bumped tasks)`` of one failed episode (see the module
+    docstring): ``start`` / ``end`` are the remaining tasks' goal distances at the hand-over
+    and at the end, ``closest`` the hand's nearest approach to each remaining site, ``dwell``
+    its median distance to each over the last ``DWELL_STEPS`` steps."""
+    moved = {t for t in end if start[t] - end[t] > MOVED}
+    target = min(dwell, key=dwell.get) if dwell else None
+    bumped = sorted(moved - {target})
+    if target in moved:
+        return "contact", target, bumped
+    if target is not None and closest.get(target, np.inf) < REACH_M:
+        return "reached", target, bumped
     if moved_m is not None and moved_m < STALL_M:
-        return "transit (stalled)", None
-    return "transit (wandering)", None
+        return "transit (stalled)", target, bumped
+    return "transit (wandering)", target, bumped
 
 
 def _support_index(dataset_id: str, normalize):
@@ -92,8 +105,10 @@ def probe(
     ``max_episode_steps`` replaces the env's time limit (a policy that is slow rather than
     stuck completes more tasks with a longer one). Returns
     ``{"levels": [{"handover", "episodes", "tasks_per_episode", "policy_tasks_per_episode",
-    "success", "expert_failed", "phases", "phase_tasks", "off_support"}, ...],
-    "demo_support": float | None}``."""
+    "success", "expert_failed", "phases", "phase_tasks", "target_dwell_m", "bumped",
+    "off_support"}, ...], "demo_support": float | None}``: ``phase_tasks`` counts
+    "phase: target task", ``target_dwell_m`` the median over those episodes of the hand's
+    dwell distance to the target (m), ``bumped`` the other remaining tasks' moved objects."""
     import torch
 
     import demos
@@ -120,6 +135,7 @@ def probe(
     levels = []
     for k in handovers:
         returns, own, successes, phases, tasks, support = [], [], [], Counter(), Counter(), []
+        bumped, dwell_m = Counter(), defaultdict(list)
         expert_failed = 0
         bar = tqdm(range(n_episodes), desc=f"probe handover {k}", disable=not progress)
         for j in bar:
@@ -128,7 +144,7 @@ def probe(
             expert.reset(obs, np.random.default_rng(seed + j), None)
             ret, info, acting = 0.0, {}, k == 0
             at_switch = 0.0 if acting else None
-            start = closest = hands = None
+            start = closest = hands = recent = None
             visited: list[np.ndarray] = []
             controller.reset()
             while True:
@@ -136,15 +152,21 @@ def probe(
                     acting, at_switch = True, ret
                     controller.reset()
                 if acting and phases_known and start is None:
-                    start, closest, hands = raw.task_distances(), {}, []
+                    start, closest, hands, recent = (
+                        raw.task_distances(),
+                        {},
+                        [],
+                        deque(maxlen=DWELL_STEPS),
+                    )
                 action = controller.act(obs) if acting else expert.act(obs)
                 obs, reward, terminated, truncated, info = env.step(action)
                 ret += float(reward)
                 if acting and phases_known:
                     done = set(info.get("tasks_completed", ()))
-                    for t, d in raw.hand_to_sites().items():
-                        if t not in done:
-                            closest[t] = min(closest.get(t, np.inf), d)
+                    sites = {t: d for t, d in raw.hand_to_sites().items() if t not in done}
+                    for t, d in sites.items():
+                        closest[t] = min(closest.get(t, np.inf), d)
+                    recent.append(sites)
                     hands.append(raw.data.site("end_effector").xpos.copy())
                 if acting and tree is not None:
                     visited.append(obs)
@@ -165,10 +187,13 @@ def probe(
                 if len(hands) >= STALL_STEPS:
                     moved = float(np.linalg.norm(hands[-1] - hands[-STALL_STEPS]))
                 near = {t: closest[t] for t in end if t in closest}
-                phase, task = _phase(start_left, end, near, moved)
+                dwell = {t: float(np.median([r[t] for r in recent if t in r])) for t in end}
+                phase, task, others = _phase(start_left, end, near, dwell, moved)
                 phases[phase] += 1
                 if task is not None:
                     tasks[f"{phase}: {task}"] += 1
+                    dwell_m[task].append(dwell[task])
+                bumped.update(others)
         levels.append(
             {
                 "handover": k,
@@ -179,6 +204,8 @@ def probe(
                 "expert_failed": expert_failed,
                 "phases": dict(phases),
                 "phase_tasks": dict(tasks.most_common()),
+                "target_dwell_m": {t: float(np.median(d)) for t, d in sorted(dwell_m.items())},
+                "bumped": dict(bumped.most_common()),
                 "off_support": None if not support else float(np.median(support)),
             }
         )
@@ -213,7 +240,13 @@ def format_probe(report: dict[str, Any]) -> str:
     for lv in report["levels"]:
         if lv["phase_tasks"]:
             top = ", ".join(f"{t} {n}" for t, n in lv["phase_tasks"].items())
-            lines.append(f"- expert does {lv['handover']}: {top}")
+            dwell = lv.get("target_dwell_m") or {}
+            where = ", ".join(f"{t} {1000 * d:.0f} mm" for t, d in dwell.items())
+            bumped = ", ".join(f"{t} {n}" for t, n in (lv.get("bumped") or {}).items())
+            lines.append(
+                f"- expert does {lv['handover']}: {top}; hand's median distance to the target "
+                f"at the end: {where or '-'}; bumped: {bumped or 'none'}"
+            )
     return "\n".join(lines)
 
 

@@ -394,6 +394,32 @@ def test_probe_hands_over_after_the_experts_tasks_and_names_the_failure_phase(tm
         assert level["off_support"] > 0
     assert report["demo_support"] > 0
     assert "| 1 |" in format_probe(report)
+    for level in report["levels"]:
+        assert sum(level["phase_tasks"].values()) == sum(level["phases"].values())
+        assert set(level["target_dwell_m"]) <= set(two["tasks"])
+
+
+def test_a_lever_bumped_on_the_way_is_not_the_failed_attempt():
+    from evaluation.probe import _phase
+
+    # The hand dwelt 7 cm from the bottom burner's knob (nearest 4.9 cm) and brushed the
+    # light switch on the way: the failure is at the burner, the switch was bumped.
+    start, end = (
+        {"light switch": 0.69, "bottom burner": 0.8},
+        {"light switch": 0.5, "bottom burner": 0.8},
+    )
+    closest, dwell = (
+        {"light switch": 0.05, "bottom burner": 0.049},
+        {"light switch": 0.12, "bottom burner": 0.07},
+    )
+    assert _phase(start, end, closest, dwell, 0.05) == (
+        "reached",
+        "bottom burner",
+        ["light switch"],
+    )
+    end["bottom burner"] = 0.6  # the knob turned part of the way
+    assert _phase(start, end, closest, dwell, 0.05)[:2] == ("contact", "bottom burner")
+    assert _phase(start, start, {}, {"kettle": 0.4}, 0.001) == ("transit (stalled)", "kettle", [])
 
 
 def test_evaluation_starts_from_perturbed_starts_when_asked():
