@@ -428,12 +428,16 @@ def _neighbours(
     offsets = np.arange(lengths.max())
     x = states.astype(np.float64)
     norms = np.einsum("ij,ij->i", x, x)
+    minus_2xt = -2.0 * x.T
     rows = max(1, _BLOCK_ELEMENTS // n)  # bounds the memory of one block of distances
+    buffer = np.empty((min(rows, len(query)), n))
     out = np.empty((len(query), k), dtype=np.int64)
     blocks = range(0, len(query), rows)
     for lo in tqdm(blocks, desc="neighbours", unit="block", disable=not progress):
         q = query[lo : lo + rows]
-        d = norms[q, None] - 2.0 * (x[q] @ x.T) + norms[None]  # [r, n] squared distances
+        # Squared distances less the query's own |q|^2, which ranks nothing: |y|^2 - 2 q.y.
+        d = np.matmul(x[q], minus_2xt, out=buffer[: len(q)])
+        d += norms
         per_episode = np.minimum.reduceat(d, starts, axis=1)  # [r, episodes]
         per_episode[np.arange(len(q)), block_of[q]] = np.inf  # never the state's own episode
         near = np.argpartition(per_episode, k - 1, axis=1)[:, :k]
@@ -532,7 +536,7 @@ def plot_ambiguity(report: AmbiguityReport, path: str | Path) -> Path:
     from evaluation.plots import draw_map
 
     title = (
-        f"{report.dataset_id}: score {report.score:.2f} "
+        f"{report.dataset_id}\nscore {report.score:.2f} "
         f"(gap > {report.threshold:g} of motion), k={report.k}, H={report.horizon}"
     )
     shown = np.clip(report.fraction, 0.0, 1.0)
