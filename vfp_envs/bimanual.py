@@ -404,8 +404,9 @@ class BimanualEnv(MujocoTaskEnv):
         any), move the desired positions and finger openings, simulate one env step."""
         values = np.asarray(self._validate_action(self._perturb(action))).reshape(2, 4)
         values[:, 3] = -values[:, 3] * FINGER_STEP  # +1 closes: the opening shrinks
-        step = np.clip(values, -self._step_limit, self._step_limit)
-        self._desired = np.clip(self._desired + step, self._ws_low, self._ws_high)
+        # np.minimum / np.maximum: np.clip's values, without its per-call dispatch overhead
+        step = np.minimum(np.maximum(values, -self._step_limit), self._step_limit)
+        self._desired = np.minimum(np.maximum(self._desired + step, self._ws_low), self._ws_high)
         self._write_ctrl()
         self._simulate_checked()
 
@@ -423,23 +424,24 @@ class BimanualEnv(MujocoTaskEnv):
 
     def finger_openings(self) -> np.ndarray:
         """Actual finger half-opening of each gripper (mean of its two fingers), metres."""
-        return self._qpos[self._finger_qpos].mean(axis=1)
+        fingers = self._qpos[self._finger_qpos]
+        return (fingers[:, 0] + fingers[:, 1]) / 2  # the mean, without np.mean's overhead
 
     def _get_obs(self) -> np.ndarray:
         obs = self._obs
-        hands, openings = self.hand_positions(), self.finger_openings()
-        for g in range(2):
-            base = GRIPPER_OBS * g
-            obs[base : base + 3] = self._desired[g, :3]
-            obs[base + 3 : base + 6] = hands[g]
-            obs[base + 6] = self._desired[g, 3]
-            obs[base + 7] = openings[g]
+        hands = self.hand_positions()
+        grippers = obs[: GRIPPER_OBS * 2].reshape(2, GRIPPER_OBS)  # a view: one row per gripper
+        grippers[:, 0:3] = self._desired[:, :3]
+        grippers[:, 3:6] = hands
+        grippers[:, 6] = self._desired[:, 3]
+        grippers[:, 7] = self.finger_openings()
         poses = self.object_poses()
         end = GRIPPER_OBS * 2 + OBJECT_OBS * len(poses)
         obs[GRIPPER_OBS * 2 : end] = poses.ravel()
         if self.relative_obs:
-            rel = [poses[o, :3] - hands[g] for g in range(2) for o in range(len(poses))]
+            # object - hand for every (gripper, object), gripper-major, then object 0 - object 1
+            rel = (poses[None, :, :3] - hands[:, None]).ravel()
             if len(poses) == 2:
-                rel.append(poses[0, :3] - poses[1, :3])
-            obs[end:] = np.tanh(np.concatenate(rel) / RELATIVE_SCALE)
+                rel = np.concatenate([rel, poses[0, :3] - poses[1, :3]])
+            obs[end:] = np.tanh(rel / RELATIVE_SCALE)
         return obs.copy()

@@ -155,16 +155,20 @@ class TubesPlacementEnv(BimanualEnv):
     def _info(self) -> dict[str, Any]:
         poses = self.object_poses()
         self._update_mode(poses)
-        w, x, y, z = poses[:, 3], poses[:, 4], poses[:, 5], poses[:, 6]
-        axis_z = 2.0 * (y * z + w * x)  # world z of the body y axis (the tube's axis)
-        inside = (
-            (np.linalg.norm(poses[:, :2] - BUCKET_XY, axis=1) < INSIDE_RADIUS)
-            & (poses[:, 2] < BUCKET_HEIGHT)
-            & (np.abs(axis_z) < _LYING_SIN)
-        )
+        # Plain floats: for two tubes, Python arithmetic costs a fraction of numpy's per-call
+        # overhead, and gives the same IEEE results.
+        in_bucket = 0
+        for px, py, pz, w, x, y, z in poses.tolist():
+            dx, dy = px - BUCKET_XY[0], py - BUCKET_XY[1]
+            axis_z = 2.0 * (y * z + w * x)  # world z of the body y axis (the tube's axis)
+            in_bucket += (
+                math.sqrt(dx * dx + dy * dy) < INSIDE_RADIUS
+                and pz < BUCKET_HEIGHT
+                and abs(axis_z) < _LYING_SIN
+            )
         success = bool(
-            inside.all()
+            in_bucket == len(poses)
             and self.object_speeds().max() < REST_SPEED
             and self.finger_openings().min() >= OPEN_MIN
         )
-        return {"is_success": success, "mode": self._mode, "tubes_in_bucket": int(inside.sum())}
+        return {"is_success": success, "mode": self._mode, "tubes_in_bucket": in_bucket}
