@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from typing import Any
 
 import numpy as np
@@ -166,17 +167,24 @@ class PushingEnv(BoxTaskEnv):
         return self._get_obs(poses), 1.0 if success else 0.0, success, False, info
 
     def _info(self, poses: np.ndarray) -> tuple[dict[str, Any], bool]:
-        # dist[b, t]: box b to target t
-        dist = np.linalg.norm(poses[:, None, :2] - self._targets[None], axis=-1)
-        on = dist < TARGET_RADIUS
-        if self._mode < 0 and on.any():
-            box, target = np.unravel_index(np.argmin(np.where(on, dist, np.inf)), dist.shape)
-            self._mode = pushing_mode(int(box), int(target))
-        success = bool((on[0, 0] and on[1, 1]) or (on[0, 1] and on[1, 0]))
+        # Plain floats for 2 boxes x 2 targets: a fraction of numpy's per-call overhead, the
+        # same IEEE results. on[b][t]: box b within TARGET_RADIUS of target t.
+        on, nearest = [[False, False], [False, False]], None
+        for b, (x, y, _) in enumerate(poses.tolist()):
+            for t, (tx, ty) in enumerate(TARGETS):
+                dx, dy = x - tx, y - ty
+                dist = math.sqrt(dx * dx + dy * dy)
+                if dist < TARGET_RADIUS:
+                    on[b][t] = True
+                    if nearest is None or dist < nearest[0]:  # the first of equals, as argmin
+                        nearest = (dist, b, t)
+        if self._mode < 0 and nearest is not None:
+            self._mode = pushing_mode(nearest[1], nearest[2])
+        success = (on[0][0] and on[1][1]) or (on[0][1] and on[1][0])
         info = {
             "is_success": success,
             "mode": self._mode,
-            "boxes_on_target": int(on.any(axis=0).sum()),
+            "boxes_on_target": (on[0][0] or on[1][0]) + (on[0][1] or on[1][1]),
         }
         return info, success
 
