@@ -279,16 +279,17 @@ def ambiguity(
             )
         batch = windows.get_batch(np.arange(len(windows)))
         states = _normalised_states(batch["obs"], windows.stats, range_eps)
-        chunks = batch["action"]
+        chunks = batch["action"].astype(np.float64)
+        if actions == "absolute":  # compare where the chunks go, not where they start
+            chunks = chunks - chunks[:, :1]
         query = np.arange(len(windows))
         if max_states is not None and max_states < len(query):
             query = np.sort(np.random.default_rng(seed).choice(query, max_states, replace=False))
         neighbours = _neighbours(states, windows.window_episode, query, k, progress)
-        motion = _motion(chunks, actions)[neighbours].mean(axis=1)
+        # motion: mean_t ||a_t - r_t|| per chunk (r_t = a_0 for targets, 0 for displacements)
+        motion = np.linalg.norm(chunks, axis=-1).mean(axis=-1)[neighbours].mean(axis=1)
         floor = MOTION_FLOOR * float(np.median(motion))
         scale = np.maximum(motion, floor if floor > 0 else np.finfo(float).tiny)
-        if actions == "absolute":  # compare where the chunks go, not where they start
-            chunks = chunks - chunks[:, :1]
         gap, local_modes = _gaps(chunks, neighbours, scale, progress)
         fraction = gap / scale
 
@@ -403,13 +404,6 @@ def _normalised_states(obs: np.ndarray, stats: dict, range_eps: float) -> np.nda
     return (obs.astype(np.float64) * scale).reshape(len(obs), -1)
 
 
-def _motion(chunks: np.ndarray, actions: str) -> np.ndarray:
-    """Mean per-step motion of each chunk ``[N, H, A]``: ``mean_t ||a_t - r_t||``."""
-    chunks = chunks.astype(np.float64)
-    ref = chunks[:, :1] if actions == "absolute" else 0.0
-    return np.linalg.norm(chunks - ref, axis=-1).mean(axis=-1)
-
-
 def _neighbours(
     states: np.ndarray, episode: np.ndarray, query: np.ndarray, k: int, progress: bool
 ) -> np.ndarray:
@@ -454,7 +448,7 @@ def _neighbours(
 def _gaps(
     chunks: np.ndarray, neighbours: np.ndarray, motion: np.ndarray, progress: bool
 ) -> tuple[np.ndarray, np.ndarray]:
-    """Averaging gap and local-mode count per state, in batches of states."""
+    """Averaging gap and local-mode count per state (``chunks`` float64), in batches."""
     n, k = neighbours.shape
     _, horizon, action_dim = chunks.shape
     size = max(1, _BATCH_ELEMENTS // (k * k * horizon * action_dim))
@@ -463,9 +457,7 @@ def _gaps(
     starts = range(0, n, size)
     for lo in tqdm(starts, desc="ambiguity", unit="batch", disable=not progress):
         sel = slice(lo, min(n, lo + size))
-        gap[sel], local_modes[sel] = _gaps_of_batch(
-            chunks[neighbours[sel]].astype(np.float64), motion[sel]
-        )
+        gap[sel], local_modes[sel] = _gaps_of_batch(chunks[neighbours[sel]], motion[sel])
     return gap, local_modes
 
 

@@ -252,21 +252,19 @@ class Normalizer(nn.Module):
                     f"stats must be {{'obs': {{'min', 'max'}}, 'action': {{'min', 'max'}}}}; "
                     f"missing {key!r} min/max (got keys {sorted(stats)})"
                 )
-            lo = torch.as_tensor(np.asarray(stats[key]["min"], dtype=np.float32))
-            hi = torch.as_tensor(np.asarray(stats[key]["max"], dtype=np.float32))
-            dim = getattr(self, f"{key}_min").shape
+            lo = np.asarray(stats[key]["min"], dtype=np.float32)
+            hi = np.asarray(stats[key]["max"], dtype=np.float32)
+            dim = tuple(getattr(self, f"{key}_min").shape)
             if lo.shape != dim or hi.shape != dim:
                 raise ValueError(
-                    f"stats[{key!r}] min/max have shapes {tuple(lo.shape)}/{tuple(hi.shape)}; "
-                    f"expected {tuple(dim)} (the config's {key}_dim)"
+                    f"stats[{key!r}] min/max have shapes {lo.shape}/{hi.shape}; "
+                    f"expected {dim} (the config's {key}_dim)"
                 )
-            if not (torch.isfinite(lo).all() and torch.isfinite(hi).all()) or (lo > hi).any():
+            if not (np.isfinite(lo).all() and np.isfinite(hi).all()) or (lo > hi).any():
                 raise ValueError(f"stats[{key!r}] must be finite with min <= max")
-            scale, offset = map(
-                torch.as_tensor, min_max_scale(lo.numpy(), hi.numpy(), self.range_eps)
-            )
+            scale, offset = min_max_scale(lo, hi, self.range_eps)
             for name, value in (("min", lo), ("max", hi), ("scale", scale), ("offset", offset)):
-                getattr(self, f"{key}_{name}").copy_(value)
+                getattr(self, f"{key}_{name}").copy_(torch.tensor(value))
         self.fitted.fill_(True)
 
     def stats(self) -> dict[str, dict[str, np.ndarray]]:

@@ -143,7 +143,6 @@ class PushingEnv(BoxTaskEnv):
             action_noise,
             noise_hold,
         )
-        self._targets = np.asarray(TARGETS)
         self._mode = -1
 
     def reset(
