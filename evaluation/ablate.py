@@ -7,7 +7,9 @@ import time
 from pathlib import Path
 from typing import Any
 
-from evaluation.evaluate import EvalResult, evaluate
+from evaluation.compare import cell_reporter
+from evaluation.evaluate import EvalResult
+from evaluation.grid import Cell, make_executor, remeasure_latency, run_grid
 
 
 def ablation_variants(
@@ -54,15 +56,21 @@ def ablate(
     seed: int = 0,
     progress: bool = True,
     env_kwargs: dict | None = None,
+    executor: str = "local",
+    workers: int | None = None,
+    address: str | None = None,
 ) -> dict[str, EvalResult]:
     """Train every variant with the quickstart budget (or ``train_steps``), evaluate all on
     the same seeds, print one table and write ``ablation.json`` and ``ablation.png``.
-    ``env_kwargs`` are the env's arguments (demos and rollouts)."""
+    ``env_kwargs`` are the env's arguments (demos and rollouts). The variants are the cells of
+    a grid (:mod:`evaluation.grid`: ``executor``, ``workers``, ``address``); rerun into the
+    same ``out``, finished variants are read back."""
     import demos
     import vfp_envs
-    from policies import PROTOCOLS, train_policy
+    from policies import PROTOCOLS
 
     env_id, env_kwargs = vfp_envs.resolve_env(env_id, env_kwargs)
+    pool = make_executor(executor, workers, address)
     proto = PROTOCOLS["quickstart"]
     steps = train_steps or proto.steps_for("vfp")
     episodes = n_episodes or proto.n_eval_episodes
@@ -70,19 +78,32 @@ def ablate(
     variants = variants or ablation_variants(env_id=env_id)
     dataset_id = demos.ensure_dataset(env_id, proto.n_demos, proto.demo_seed, None, env_kwargs)
     start = time.perf_counter()
-    results: dict[str, EvalResult] = {}
-    dataset = None
+    cells = []
     for label, overrides in variants.items():
         slug = label.lower().replace("/", "").replace(" ", "-").replace("=", "")
-        ckpt = out / "checkpoints" / slug
-        _, dataset = train_policy(
-            "vfp", dataset_id, ckpt, steps, seed=seed, protocol=proto, overrides=overrides,
-            progress=progress, dataset=dataset, env_id=env_id,
-        )  # fmt: skip
-        results[label] = evaluate(
-            str(ckpt), env_id, n_episodes=episodes, seed=proto.eval_seed, progress=progress,
-            name=label, env_kwargs=env_kwargs,
-        )  # fmt: skip
+        evaluation = {
+            "n_episodes": episodes, "seed": proto.eval_seed, "env_kwargs": env_kwargs,
+            "name": label,
+        }  # fmt: skip
+        train = {
+            "dataset_id": dataset_id, "steps": steps, "protocol": proto, "overrides": overrides,
+        }  # fmt: skip
+        cells.append(
+            Cell(
+                slug,
+                str(out / "cells" / slug),
+                "vfp",
+                seed,
+                str(out / "checkpoints" / slug),
+                env_id,
+                evaluation,
+                train,
+            )
+        )
+    grid = run_grid(cells, pool, progress, cell_reporter(pool, progress))
+    results: dict[str, EvalResult] = {}
+    for label, cell, done in zip(variants, cells, grid.results, strict=True):
+        results[label] = remeasure_latency(done.result, cell.checkpoint)
         print(results[label].summary())
     table = format_ablation(results)
     print()
@@ -94,6 +115,7 @@ def ablate(
         "train_steps": steps,
         "n_episodes": episodes,
         "eval_seed": proto.eval_seed,
+        "executor": {"name": executor, "workers": workers, "address": address},
         "wall_time_s": time.perf_counter() - start,
         "variants": {k: {"overrides": variants[k], **r.to_dict()} for k, r in results.items()},
         "table": table,

@@ -13,6 +13,8 @@ import sys
 from pathlib import Path
 
 from evaluation.compare import CompareConfig
+from evaluation.grid import EXECUTORS, MissingExtra
+from evaluation.quickstart import QUICKSTART_WORKERS
 
 
 def _env_kwargs(pairs: list[str] | None) -> dict:
@@ -131,8 +133,14 @@ def _train_dataset(args: argparse.Namespace) -> str:
 
 
 def cmd_train(args: argparse.Namespace) -> int:
+    import os
+
     from policies import train_policy
 
+    if args.nproc is not None and args.nproc < 1:
+        raise ValueError(f"--nproc {args.nproc}; expected a process count >= 1")
+    if (args.nproc or 1) > 1 and "WORLD_SIZE" not in os.environ:
+        return _torchrun(args.nproc, args.argv)
     train_policy(
         args.policy,
         _train_dataset(args),
@@ -147,8 +155,29 @@ def cmd_train(args: argparse.Namespace) -> int:
         device=args.device,
         overrides=_overrides(args.set),
     )
-    print(f"trained {args.policy} -> {args.out} (load with policies.load_policy)")
+    if os.environ.get("RANK", "0") == "0":
+        print(f"trained {args.policy} -> {args.out} (load with policies.load_policy)")
     return 0
+
+
+def _torchrun(nproc: int, argv: list[str]) -> int:
+    """Run this ``vfp train`` command again under ``torchrun`` with ``nproc`` processes on this
+    machine (``torch.distributed.run --standalone``); returns its exit status."""
+    import subprocess
+
+    rest, skip = [], False
+    for arg in argv:
+        if skip:
+            skip = False
+        elif arg == "--nproc":
+            skip = True
+        elif not arg.startswith("--nproc="):
+            rest.append(arg)
+    command = [
+        sys.executable, "-m", "torch.distributed.run", "--standalone",
+        f"--nproc-per-node={nproc}", "-m", "evaluation.cli", *rest,
+    ]  # fmt: skip
+    return subprocess.call(command)
 
 
 N_ACT_HELP = "actions executed per plan (default: the checkpoint's)"
@@ -237,9 +266,14 @@ def cmd_compare(args: argparse.Namespace) -> int:
         device=args.device,
         env_kwargs=_env_kwargs(args.env_kwargs),
         rollouts_per_context=args.rollouts_per_context,
+        **_executor_args(args),
     )
     print(compare(config).format())
     return 0
+
+
+def _executor_args(args: argparse.Namespace) -> dict:
+    return {"executor": args.executor, "workers": args.workers, "address": args.address}
 
 
 def _compare_suite(args: argparse.Namespace, policy_names: list[str]) -> int:
@@ -256,7 +290,7 @@ def _compare_suite(args: argparse.Namespace, policy_names: list[str]) -> int:
         args.suite, policies=policy_names, out=out, protocol=args.protocol,
         train_seeds=args.train_seeds, train_steps=args.train_steps, preset=args.preset,
         n_episodes=args.episodes, device=args.device,
-        rollouts_per_context=args.rollouts_per_context,
+        rollouts_per_context=args.rollouts_per_context, **_executor_args(args),
     )  # fmt: skip
     return 0
 
@@ -280,7 +314,7 @@ def cmd_ablate(args: argparse.Namespace) -> int:
 
     ablate(
         args.env, out=args.out, train_steps=args.train_steps, n_episodes=args.episodes,
-        env_kwargs=_env_kwargs(args.env_kwargs),
+        env_kwargs=_env_kwargs(args.env_kwargs), **_executor_args(args),
     )  # fmt: skip
     return 0
 
@@ -288,7 +322,10 @@ def cmd_ablate(args: argparse.Namespace) -> int:
 def cmd_quickstart(args: argparse.Namespace) -> int:
     from evaluation.quickstart import quickstart
 
-    report = quickstart(out=args.out, train_steps=args.train_steps, n_episodes=args.episodes)
+    report = quickstart(
+        out=args.out, train_steps=args.train_steps, n_episodes=args.episodes,
+        **_executor_args(args),
+    )  # fmt: skip
     print(report.format())
     return 0
 
@@ -298,6 +335,28 @@ ENV_KWARGS_HELP = (
     "the env's arguments, e.g. num_boxes=6 (Sorting) or env_name=hammer (Meta-World/MT1 or "
     "vfp/MetaWorld-v0); values are read as JSON when they parse"
 )
+
+
+def _add_executor(parser: argparse.ArgumentParser, default_workers: str = "1") -> None:
+    g = parser.add_argument_group("executor (how the train -> evaluate cells run)")
+    g.add_argument(
+        "--executor",
+        choices=EXECUTORS,
+        default="local",
+        help="local: a pool of --workers processes; ray: a Ray cluster (extra: ray)",
+    )
+    g.add_argument(
+        "--workers",
+        type=int,
+        default=None,
+        help=f"local: one-thread worker processes (default {default_workers}; "
+        "1: one cell after another in this process)",
+    )
+    g.add_argument(
+        "--address",
+        default=None,
+        help="ray: the cluster address (default: RAY_ADDRESS, else a local Ray)",
+    )
 
 
 def _add_env_kwargs(parser: argparse.ArgumentParser) -> None:
@@ -394,6 +453,9 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--resume", action="store_true", help="continue from --out's train state")
     t.add_argument("--device", default=None, help="cuda | cpu (default: cuda if available)")
     t.add_argument("--set", nargs="*", metavar="FIELD=VALUE", help="config overrides")
+    t.add_argument("--nproc", type=int, default=None,
+                   help="data-parallel processes on this machine (runs torchrun; the global "
+                   "batch is kept; CUDA: one GPU each)")  # fmt: skip
     t.set_defaults(func=cmd_train)
 
     e = sub.add_parser("eval", help="evaluate checkpoint(s) on an env")
@@ -452,6 +514,7 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("--device", default=None)
     _add_env_kwargs(c)
     c.add_argument("--rollouts-per-context", type=int, default=None, help=CONTEXT_HELP)
+    _add_executor(c)
     c.set_defaults(func=cmd_compare)
 
     d = sub.add_parser("diagnose", help="why a VFP works or not (latents, gate, modes)")
@@ -468,24 +531,30 @@ def build_parser() -> argparse.ArgumentParser:
     a.add_argument("--out", type=Path, default=Path("runs/ablate"))
     a.add_argument("--train-steps", type=int, default=None)
     a.add_argument("--episodes", type=int, default=None)
+    _add_executor(a)
     a.set_defaults(func=cmd_ablate)
 
     q = sub.add_parser("quickstart", help="the main job on vfp/Avoiding-v0, minutes on a laptop")
     q.add_argument("--out", type=Path, default=Path("runs/quickstart"))
     q.add_argument("--train-steps", type=int, default=None, help="override (for smoke runs)")
     q.add_argument("--episodes", type=int, default=None, help="override evaluation rollouts")
+    _add_executor(q, default_workers=str(QUICKSTART_WORKERS))
     q.set_defaults(func=cmd_quickstart)
     return parser
 
 
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
+    argv = sys.argv[1:] if argv is None else list(argv)
     args = parser.parse_args(argv)
+    args.argv = argv
     from gymnasium.error import Error as GymError
 
     try:
         return int(args.func(args) or 0)
-    except (ValueError, FileNotFoundError, FileExistsError, KeyError, GymError) as err:
+    except (
+        ValueError, FileNotFoundError, FileExistsError, KeyError, GymError, MissingExtra,
+    ) as err:  # fmt: skip
         print(f"vfp {args.command}: error: {err}", file=sys.stderr)
         return 2
 

@@ -15,9 +15,28 @@ from typing import Any
 
 import numpy as np
 
-from evaluation.evaluate import EvalResult, evaluate
+from evaluation.evaluate import EvalResult, combine_seeds
+from evaluation.grid import (
+    Cell,
+    CellResult,
+    Executor,
+    GridRun,
+    fingerprint,
+    make_executor,
+    remeasure_latency,
+    run_grid,
+)
 
-__all__ = ["POLICY_LABELS", "CompareConfig", "CompareReport", "compare", "format_table"]
+__all__ = [
+    "POLICY_LABELS",
+    "CompareConfig",
+    "ComparePlan",
+    "CompareReport",
+    "compare",
+    "finish_compare",
+    "format_table",
+    "plan_compare",
+]
 
 POLICY_LABELS = {"dp": "DP", "fp": "FlowPolicy", "fm": "FM", "vfp": "VFP"}
 
@@ -64,6 +83,12 @@ class CompareConfig:
     """Rollouts per start context; None: the task's (``TaskSpec.rollouts_per_context``)."""
     progress: bool = True
     """Progress bars and per-policy summaries while running."""
+    executor: str = "local"
+    """How the train -> evaluate cells run (``evaluation.grid``): ``local`` or ``ray``."""
+    workers: int | None = None
+    """``local``: worker processes (None or 1: one cell after another in this process)."""
+    address: str | None = None
+    """``ray``: the cluster's address (None: ``RAY_ADDRESS``, else a local Ray)."""
 
     def __post_init__(self) -> None:
         for name in ("train_seeds", "train_steps", "n_episodes", "rollouts_per_context"):
@@ -154,6 +179,44 @@ def format_table(results: dict[str, EvalResult], return_label: str | None = None
     return "\n".join(lines)
 
 
+def compare_cells(
+    cfg: CompareConfig,
+    env_id: str,
+    env_kwargs: dict[str, Any],
+    proto: Any,
+    dataset_id: str | None,
+    rollouts_per_context: int,
+    out: Path,
+) -> list[Cell]:
+    """The grid of a comparison: one cell per policy and training seed (train, then evaluate
+    on the shared seeds), or one per given checkpoint."""
+    cells = []
+    for name in cfg.policies:
+        evaluation = {
+            "n_episodes": proto.n_eval_episodes,
+            "seed": proto.eval_seed,
+            "env_kwargs": env_kwargs,
+            "rollouts_per_context": rollouts_per_context,
+            "name": name,
+        }
+        given = list(cfg.checkpoints.get(name) or [])
+        for k, ckpt in enumerate(given):
+            key = f"{_checkpoint_name(name, k, len(given))}-given"
+            cell = Cell(key, str(out / "cells" / key), name, k, str(ckpt), env_id, evaluation)
+            cells.append(replace(cell, fingerprint=fingerprint(ckpt)))
+        for k in range(0 if given else proto.train_seeds):
+            key = _checkpoint_name(name, k, proto.train_seeds)
+            train = {
+                "dataset_id": dataset_id, "steps": proto.steps_for(name), "preset": cfg.preset,
+                "protocol": proto, "device": cfg.device, "overrides": cfg.overrides.get(name),
+            }  # fmt: skip
+            ckpt = str(out / "checkpoints" / key)
+            cells.append(
+                Cell(key, str(out / "cells" / key), name, k, ckpt, env_id, evaluation, train)
+            )
+    return cells
+
+
 def write_plots(
     results: dict[str, EvalResult],
     env_id: str,
@@ -209,13 +272,25 @@ def write_plots(
     return paths
 
 
-def compare(config: CompareConfig | None = None) -> CompareReport:
-    """Train each policy (or load ``config.checkpoints[policy]``), evaluate all on the same
-    seeds, and write ``results.json``, checkpoints, plots (and videos) into ``config.out``.
+@dataclass
+class ComparePlan:
+    """A comparison ready to run: its resolved settings and its grid of cells
+    (:func:`plan_compare`); :func:`finish_compare` turns the cells' results into the report."""
 
-    ``Meta-World/MT1`` (``env_kwargs={"env_name": task}``) is resolved to ``vfp/MetaWorld-v0``;
-    :func:`evaluation.suite.compare_suite` runs a whole Meta-World group.
-    """
+    config: CompareConfig
+    env_id: str
+    env_kwargs: dict[str, Any]
+    protocol: Any
+    dataset_id: str | None
+    rollouts_per_context: int
+    out: Path
+    cells: list[Cell]
+    start: float
+
+
+def plan_compare(config: CompareConfig | None = None) -> ComparePlan:
+    """Check the configuration (unknown policies, config fields, executors fail here, before
+    any work), make the demos if the protocol's dataset is missing, and lay out the cells."""
     import demos
     import policies as zoo
     import vfp_envs
@@ -224,7 +299,7 @@ def compare(config: CompareConfig | None = None) -> CompareReport:
     env_id, env_kwargs = vfp_envs.resolve_env(cfg.env_id, cfg.env_kwargs)
     task = vfp_envs.task_spec(env_id)
     proto = zoo.get_protocol(cfg.protocol or task.protocol)
-    for name in cfg.policies:  # unknown names and config fields fail here, before any work
+    for name in cfg.policies:
         overrides = {**task.policy_overrides(), **cfg.overrides.get(name, {})}
         zoo.make_policy(name, obs_dim=1, action_dim=1, preset=cfg.preset, **overrides)
     proto = replace(
@@ -235,50 +310,75 @@ def compare(config: CompareConfig | None = None) -> CompareReport:
     if cfg.train_steps:
         proto = replace(proto, train_steps=cfg.train_steps, policy_steps={})
     rollouts_per_context = cfg.rollouts_per_context or task.rollouts_per_context
+    make_executor(cfg.executor, cfg.workers, cfg.address)
     out = Path(cfg.out)
     out.mkdir(parents=True, exist_ok=True)
-    checkpoints = cfg.checkpoints
     start = time.perf_counter()
     dataset_id = cfg.dataset_id
-    if any(not checkpoints.get(name) for name in cfg.policies):
+    if any(not cfg.checkpoints.get(name) for name in cfg.policies):
         dataset_id = demos.ensure_dataset(
             env_id, proto.n_demos, proto.demo_seed, dataset_id, env_kwargs, cfg.progress
         )
+    cells = compare_cells(cfg, env_id, env_kwargs, proto, dataset_id, rollouts_per_context, out)
+    return ComparePlan(
+        cfg, env_id, env_kwargs, proto, dataset_id, rollouts_per_context, out, cells, start
+    )
+
+
+def compare(config: CompareConfig | None = None) -> CompareReport:
+    """Train each policy (or load ``config.checkpoints[policy]``), evaluate all on the same
+    seeds, and write ``results.json``, checkpoints, plots (and videos) into ``config.out``.
+
+    The cells (one per policy and training seed) run through ``config.executor``
+    (:mod:`evaluation.grid`); rerun into the same ``out``, finished cells are read back.
+    ``Meta-World/MT1`` (``env_kwargs={"env_name": task}``) is resolved to ``vfp/MetaWorld-v0``;
+    :func:`evaluation.suite.compare_suite` runs a whole Meta-World group.
+    """
+    plan = plan_compare(config)
+    cfg = plan.config
+    executor = make_executor(cfg.executor, cfg.workers, cfg.address)
+    grid = run_grid(plan.cells, executor, cfg.progress, cell_reporter(executor, cfg.progress))
+    return finish_compare(plan, grid)
+
+
+def cell_reporter(executor: Executor, progress: bool):
+    """Prints each cell's summary as it lands (where cells run beside each other)."""
+
+    def report(cell: Cell, done: CellResult) -> None:
+        if progress and not executor.inline:
+            print(f"{cell.key}: {done.result.summary()}")
+
+    return report
+
+
+def finish_compare(plan: ComparePlan, grid: GridRun) -> CompareReport:
+    """Merge the cells' results per policy (mean over training seeds), re-measure latencies
+    one policy after another, write ``results.json``, the plots and videos."""
+    import policies as zoo
+
+    cfg, proto, out = plan.config, plan.protocol, plan.out
+    env_id, env_kwargs, checkpoints = plan.env_id, plan.env_kwargs, cfg.checkpoints
+    finished = {c.key: r for c, r in zip(plan.cells, grid.results, strict=True)}
     results: dict[str, EvalResult] = {}
     timings: dict[str, float] = {}
-    dataset = None
     for name in cfg.policies:
-        t0 = time.perf_counter()
-        trained = list(checkpoints.get(name) or [])
-        for k in range(0 if trained else proto.train_seeds):
-            ckpt = out / "checkpoints" / _checkpoint_name(name, k, proto.train_seeds)
-            _, dataset = zoo.train_policy(
-                name, dataset_id, ckpt, seed=k, preset=cfg.preset, protocol=proto,
-                device=cfg.device, overrides=cfg.overrides.get(name), progress=cfg.progress,
-                dataset=dataset, env_id=env_id,
-            )  # fmt: skip
-            trained.append(str(ckpt))
-        timings[f"{name}_train_s"] = time.perf_counter() - t0
-        results[name] = evaluate(
-            trained if len(trained) > 1 else trained[0], env_id,
-            n_episodes=proto.n_eval_episodes, seed=proto.eval_seed, progress=cfg.progress,
-            name=name, env_kwargs=env_kwargs, rollouts_per_context=rollouts_per_context,
-        )  # fmt: skip
+        own = [c for c in plan.cells if c.policy == name]
+        parts = [finished[c.key] for c in own]
+        timings[f"{name}_train_s"] = sum(p.train_s or 0.0 for p in parts)
+        timings[f"{name}_eval_s"] = sum(p.eval_s for p in parts)
+        seeds = [p.result for p in parts]
+        merged = seeds[0] if len(seeds) == 1 else combine_seeds(seeds, name)
+        results[name] = remeasure_latency(merged, own[0].checkpoint)
         if cfg.progress:
             print(results[name].summary())
-    wall = time.perf_counter() - start
+    wall = time.perf_counter() - plan.start
     table = format_table(results, _return_label(env_id))
     paths = write_plots(results, env_id, out, env_kwargs=env_kwargs)
     if cfg.video:
         from evaluation.video import record_video
 
         for name in results:
-            given = checkpoints.get(name)
-            ckpt = (
-                given[0]
-                if given
-                else str(out / "checkpoints" / _checkpoint_name(name, 0, proto.train_seeds))
-            )
+            ckpt = next(c.checkpoint for c in plan.cells if c.policy == name)
             agent = zoo.ActionChunkController(zoo.load_policy(ckpt), num_envs=1)
             paths[f"video_{name}"] = record_video(
                 agent, env_id, out / f"video_{name}.mp4", seed=proto.eval_seed,
@@ -287,13 +387,16 @@ def compare(config: CompareConfig | None = None) -> CompareReport:
     record = {
         "env_id": env_id,
         "protocol": proto.name,
-        "dataset_id": dataset_id,
+        "dataset_id": plan.dataset_id,
         "preset": cfg.preset,
         "train_steps": {n: proto.steps_for(n) for n in cfg.policies if not checkpoints.get(n)},
         "train_seeds": proto.train_seeds,
         "eval_seed": proto.eval_seed,
         "env_kwargs": env_kwargs,
-        "rollouts_per_context": rollouts_per_context,
+        "rollouts_per_context": plan.rollouts_per_context,
+        "executor": {"name": cfg.executor, "workers": cfg.workers, "address": cfg.address},
+        "cells_run": grid.ran,
+        "cells_reused": grid.reused,
         "wall_time_s": wall,
         "timings_s": timings,
         "policies": {name: r.to_dict() for name, r in results.items()},

@@ -7,6 +7,8 @@ from pathlib import Path
 from evaluation.compare import CompareConfig, CompareReport, compare
 
 QUICKSTART_ENV = "vfp/Avoiding-v0"
+#: Worker processes of the local executor for the quickstart's three cells.
+QUICKSTART_WORKERS = 1
 
 
 def quickstart(
@@ -14,11 +16,16 @@ def quickstart(
     train_steps: int | None = None,
     n_episodes: int | None = None,
     progress: bool = True,
+    executor: str = "local",
+    workers: int | None = None,
+    address: str | None = None,
 ) -> CompareReport:
     """Generate the Avoiding demos (if absent), plot them, train DP, FlowPolicy and VFP with
     the ``d3il`` preset on the quickstart budget, evaluate all on the same seeds and write
     ``results.json``, the demo plot and the trajectory plot into ``out``; returns the report
-    (``print(report.format())`` shows the table)."""
+    (``print(report.format())`` shows the table). The three trainings run side by side on
+    :data:`QUICKSTART_WORKERS` one-thread processes unless ``workers`` (or ``executor="ray"``)
+    says otherwise; the table is the same either way."""
     import demos
     from evaluation.plots import plot_dataset
     from policies import PROTOCOLS
@@ -36,5 +43,8 @@ def quickstart(
         out=out,
         dataset_id=dataset_id,
         progress=progress,
+        executor=executor,
+        workers=workers if workers is not None or executor != "local" else QUICKSTART_WORKERS,
+        address=address,
     )
     return compare(config)

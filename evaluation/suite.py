@@ -6,12 +6,20 @@ from __future__ import annotations
 import json
 import time
 from collections.abc import Sequence
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from evaluation.compare import POLICY_LABELS, CompareConfig, compare
+from evaluation.compare import (
+    POLICY_LABELS,
+    CompareConfig,
+    cell_reporter,
+    finish_compare,
+    plan_compare,
+)
+from evaluation.grid import GridRun, make_executor, run_grid
 from vfp_envs.metaworld import ENV_ID, TASK_GROUPS
 
 #: Display names of the groups, with the paper's task counts.
@@ -36,17 +44,20 @@ def compare_suite(
     out: str | Path = "runs/suite",
     reuse: bool = True,
     progress: bool = True,
+    executor: str = "local",
+    workers: int | None = None,
+    address: str | None = None,
     **compare_kwargs: Any,
 ) -> dict[str, Any]:
     """Run :func:`~evaluation.compare.compare` on every task of ``suite`` (each into
     ``out/<task>``), print a table per group (success per task and policy, and the group
     mean) and a summary (the paper's Table I layout), and write ``out/suite_results.json``.
-
     ``compare_kwargs`` go to every task's ``compare`` (``protocol``, ``train_steps``,
     ``train_seeds``, ``n_episodes``, ``preset``, ``device``); the default protocol is
-    ``"metaworld"``. With ``reuse``, a task whose ``out/<task>/results.json`` was written with
-    the same policies, protocol and steps is read back instead of retrained, so an interrupted
-    suite continues where it stopped.
+    ``"metaworld"``. All tasks' cells form one grid (:mod:`evaluation.grid`), run by
+    ``executor`` (``local`` with ``workers``, or ``ray`` at ``address``). With ``reuse``, a
+    cell whose result was written with the same specification is read back instead of rerun,
+    so an interrupted suite continues where it stopped.
     """
     groups = suite_groups(suite)
     for key in ("env_id", "env_kwargs", "checkpoints", "dataset_id"):
@@ -54,11 +65,29 @@ def compare_suite(
             raise ValueError(f"{key} cannot be given with a suite: each task sets its own")
     out = Path(out)
     start = time.perf_counter()
-    per_task: dict[str, dict[str, Any]] = {}
-    for group, tasks in groups.items():
+    pool = make_executor(executor, workers, address)
+    plans = {}
+    for tasks in groups.values():
         for task in tasks:
-            print(f"\n=== {suite}: {GROUP_LABELS[group]} / {task} ===")
-            per_task[task] = _run_task(task, policies, out / task, reuse, progress, compare_kwargs)
+            config = CompareConfig(
+                env_id=ENV_ID, env_kwargs={"env_name": task}, policies=tuple(policies),
+                out=out / task, progress=progress, executor=executor, workers=workers,
+                address=address, **compare_kwargs,
+            )  # fmt: skip
+            plans[task] = plan_compare(config)
+    cells = [replace(c, key=f"{task}/{c.key}") for task, p in plans.items() for c in p.cells]
+    grid = run_grid(cells, pool, progress, cell_reporter(pool, progress), reuse=reuse)
+    per_task: dict[str, dict[str, Any]] = {}
+    done = iter(grid.results)
+    for task, plan in plans.items():
+        own = [next(done) for _ in plan.cells]
+        keys = {f"{task}/{c.key}": c.key for c in plan.cells}
+        part = GridRun(
+            results=own,
+            ran=[keys[k] for k in grid.ran if k in keys],
+            reused=[keys[k] for k in grid.reused if k in keys],
+        )
+        per_task[task] = finish_compare(plan, part).record
     tables = {
         group: format_group_table(GROUP_LABELS[group], tasks, per_task, policies)
         for group, tasks in groups.items()
@@ -75,6 +104,7 @@ def compare_suite(
         "groups": {g: list(t) for g, t in groups.items()},
         "policies": list(policies),
         "compare_kwargs": {k: v for k, v in compare_kwargs.items() if _jsonable(v)},
+        "executor": {"name": executor, "workers": workers, "address": address},
         "wall_time_s": time.perf_counter() - start,
         "tasks": per_task,
         "summary": summary,
@@ -85,38 +115,6 @@ def compare_suite(
     (out / "suite_results.json").write_text(json.dumps(record, indent=2))
     print(f"\nwrote {out / 'suite_results.json'}")
     return record
-
-
-def _run_task(task, policies, out: Path, reuse: bool, progress: bool, kwargs) -> dict[str, Any]:
-    """One task's ``results.json`` record (read back when ``reuse`` and it matches)."""
-    path = out / "results.json"
-    if reuse and path.exists():
-        record = json.loads(path.read_text())
-        same = (
-            list(record.get("policies", {})) == list(policies)
-            and record.get("protocol") == (kwargs.get("protocol") or "metaworld")
-            and record.get("requested", {}) == _requested(kwargs)
-        )
-        if same:
-            print(f"reusing {path}")
-            return record
-    config = CompareConfig(
-        env_id=ENV_ID, env_kwargs={"env_name": task}, policies=tuple(policies), out=out,
-        progress=progress, **kwargs,
-    )  # fmt: skip
-    if progress:
-        print(compare(config).format())
-    else:
-        compare(config)
-    record = json.loads(path.read_text())
-    record["requested"] = _requested(kwargs)
-    path.write_text(json.dumps(record, indent=2))
-    return record
-
-
-def _requested(kwargs: dict[str, Any]) -> dict[str, Any]:
-    keys = ("train_steps", "train_seeds", "n_episodes", "preset")
-    return {k: kwargs.get(k) for k in keys if kwargs.get(k) is not None}
 
 
 def _jsonable(value: Any) -> bool:

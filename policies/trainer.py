@@ -7,6 +7,14 @@ checkpoint of the EMA policy (``load_policy(out)``) plus ``out/train_state/`` ho
 optimiser, EMA, scheduler and RNG states (safetensors + JSON, no pickle); ``resume=True``
 continues exactly: resuming at step N and training to N + M gives the weights of an
 uninterrupted N + M run, bit for bit on CPU.
+
+Started by ``torchrun`` (``WORLD_SIZE`` > 1; ``vfp train --nproc N`` launches it), the same
+``train`` is data-parallel: every rank samples ``batch_size / world_size`` windows from its
+own generator (seeded by ``seed`` and the rank), the gradients are averaged over the ranks by
+one all-reduce per step (gloo on the CPU, NCCL on CUDA), so the global batch and every rank's
+weights stay those of one run; the EMA, the logs, the progress bar and the checkpoints live on
+rank 0 (the others wait at a barrier while it saves), and a checkpoint holds every rank's RNG
+state, so ``resume=True`` with the same number of processes continues exactly.
 """
 
 from __future__ import annotations
@@ -29,7 +37,7 @@ from tqdm.auto import tqdm
 from policies.base import Policy
 from policies.common.io import atomic_write_dir, cpu_state_dict, read_safetensors
 
-__all__ = ["TrainConfig", "TrainDataset", "train"]
+__all__ = ["Ranks", "TrainConfig", "TrainDataset", "train"]
 
 logger = logging.getLogger(__name__)
 STATE_DIR = "train_state"
@@ -129,15 +137,24 @@ def train(
     """Train ``policy`` on ``dataset`` and return its EMA copy in eval mode.
 
     The returned policy carries ``train_history``: one dict per log point with ``step``, ``lr``,
-    ``loss`` and the policy's loss terms (window means). Seeds ``torch`` globally from
-    ``config.seed`` at the start of a fresh run (seed before ``make_policy`` too, for identical
-    initial weights).
+    ``loss`` and the policy's loss terms (window means, over every rank). In a multi-process
+    run (see the module docstring) ranks other than 0 return the trained, not the EMA, weights.
+    Seeds ``torch`` globally from ``config.seed`` at the start of a fresh run (seed before
+    ``make_policy`` too, for identical initial weights).
     """
     config = config or TrainConfig()
     _check_dataset(policy, dataset)
     if resume and out is None:
         raise ValueError("resume=True needs out= (the directory of the run to continue)")
     device = torch.device(config.device or ("cuda" if torch.cuda.is_available() else "cpu"))
+    world = int(os.environ.get("WORLD_SIZE", "1"))
+    if world > 1 and config.batch_size % world:
+        raise ValueError(
+            f"batch_size={config.batch_size} does not split over {world} processes; "
+            "expected a multiple of the process count (the global batch is kept)"
+        )
+    ranks = Ranks.from_env(device)
+    device = ranks.device
     if not bool(policy.normalizer.fitted):
         policy.normalizer.fit(dataset.stats)
     elif not _same_stats(policy.normalizer.stats(), dataset.stats):
@@ -151,6 +168,7 @@ def train(
         # small; flushing them to zero is harmless.
         torch.set_flush_denormal(True)
     policy.to(device).train()
+    ranks.broadcast(policy)  # every rank starts from rank 0's weights
     ema = copy.deepcopy(policy).eval().requires_grad_(False)
     params = list(policy.parameters())
     ema_params = list(ema.parameters())
@@ -158,24 +176,25 @@ def train(
         params, lr=config.lr, betas=config.betas, weight_decay=config.weight_decay
     )
     warmup = config.effective_warmup
-    rng = np.random.default_rng(config.seed)
+    rng = np.random.default_rng(ranks.seed(config.seed))
+    per_rank = config.batch_size // ranks.world
     step, history = 0, []
     if resume:
-        step, history = _load_state(Path(out), policy, ema, optimizer, rng, config)
+        step, history = _load_state(Path(out), policy, ema, optimizer, rng, config, ranks)
     else:
-        torch.manual_seed(config.seed)
+        torch.manual_seed(ranks.seed(config.seed))
 
     bar = tqdm(
         total=config.steps,
         initial=step,
-        disable=not config.progress,
-        desc=f"train {policy.name}",
+        disable=not config.progress or not ranks.main,
+        desc=f"train {policy.name}" + (f" ({ranks.world} processes)" if ranks.world > 1 else ""),
         dynamic_ncols=True,
     )
     window: torch.Tensor | None = None
     window_len, keys = 0, ["loss"]
     while step < config.steps:
-        idx = rng.integers(0, len(dataset), size=config.batch_size)
+        idx = rng.integers(0, len(dataset), size=per_rank)
         batch = {
             k: torch.from_numpy(np.ascontiguousarray(v, dtype=np.float32)).to(device)
             for k, v in dataset.get_batch(idx).items()
@@ -186,11 +205,13 @@ def train(
         loss, info = policy(batch)
         optimizer.zero_grad(set_to_none=True)
         loss.backward()
+        ranks.average_gradients(params)
         optimizer.step()
-        with torch.no_grad():  # ema <- decay * ema + (1 - decay) * params
-            decay = ema_decay(step, config)
-            torch._foreach_mul_(ema_params, decay)
-            torch._foreach_add_(ema_params, params, alpha=1.0 - decay)
+        if ranks.main:
+            with torch.no_grad():  # ema <- decay * ema + (1 - decay) * params
+                decay = ema_decay(step, config)
+                torch._foreach_mul_(ema_params, decay)
+                torch._foreach_add_(ema_params, params, alpha=1.0 - decay)
         step += 1
         bar.update(1)
 
@@ -204,17 +225,126 @@ def train(
             or (config.checkpoint_every is not None and step % config.checkpoint_every == 0)
         )
         if step % config.log_every == 0 or checkpoint or step == config.steps:
-            means = (window / window_len).tolist()
+            means = ranks.mean(window / window_len).tolist()
             entry = {"step": step, "lr": lr, **dict(zip(keys, means, strict=True))}
             history.append(entry)
             bar.set_postfix(loss=f"{entry['loss']:.4f}")
             logger.info("step %d %s", step, {k: round(v, 5) for k, v in entry.items()})
             window, window_len = None, 0
         if checkpoint:
-            _save_state(Path(out), policy, ema, optimizer, rng, config, step, history)
+            ranks.check_same_weights(params, step)
+            rank_rngs = ranks.gather_rng(rng)
+            if ranks.main:
+                _save_state(
+                    Path(out), policy, ema, optimizer, rng, config, step, history, rank_rngs
+                )
+            ranks.barrier()
     bar.close()
+    if not ranks.main:  # the EMA lives on rank 0; the others return the trained weights
+        ema.load_state_dict(policy.state_dict())
     ema.train_history = history
     return ema
+
+
+@dataclasses.dataclass
+class Ranks:
+    """This process's place in a ``torchrun`` job (``RANK``, ``WORLD_SIZE``, ``LOCAL_RANK``);
+    the defaults are one process. The collective operations are no-ops for one process."""
+
+    rank: int = 0
+    world: int = 1
+    device: torch.device = dataclasses.field(default_factory=lambda: torch.device("cpu"))
+
+    @classmethod
+    def from_env(cls, device: torch.device) -> Ranks:
+        """One process unless ``WORLD_SIZE`` > 1; then joins (or reuses) the process group:
+        gloo on the CPU, NCCL on CUDA, each rank on GPU ``LOCAL_RANK``."""
+        import torch.distributed as dist
+
+        world = int(os.environ.get("WORLD_SIZE", "1"))
+        if world <= 1:
+            return cls(device=device)
+        if device.type == "cuda":
+            device = torch.device("cuda", int(os.environ.get("LOCAL_RANK", "0")))
+            torch.cuda.set_device(device)
+        if not dist.is_initialized():
+            dist.init_process_group("nccl" if device.type == "cuda" else "gloo")
+        return cls(rank=dist.get_rank(), world=dist.get_world_size(), device=device)
+
+    @property
+    def main(self) -> bool:
+        """Rank 0: the one that logs, keeps the EMA and writes checkpoints."""
+        return self.rank == 0
+
+    def seed(self, seed: int) -> int:
+        """The seed of this rank's generators (one process: ``seed`` itself)."""
+        if self.world == 1:
+            return seed
+        return int(np.random.SeedSequence([seed, self.rank]).generate_state(1)[0])
+
+    def broadcast(self, module: torch.nn.Module) -> None:
+        if self.world > 1:
+            import torch.distributed as dist
+
+            for tensor in module.state_dict().values():
+                dist.broadcast(tensor, 0)
+
+    def average_gradients(self, params: list[torch.nn.Parameter]) -> None:
+        """Mean of every gradient over the ranks, in one all-reduce (a parameter a rank's
+        batch did not reach counts as a zero gradient there)."""
+        if self.world == 1:
+            return
+        import torch.distributed as dist
+
+        grads = [p.grad if p.grad is not None else torch.zeros_like(p) for p in params]
+        flat = torch.cat([g.reshape(-1) for g in grads])
+        dist.all_reduce(flat)
+        flat /= self.world
+        offset = 0
+        for p, g in zip(params, grads, strict=True):
+            n = g.numel()
+            p.grad = flat[offset : offset + n].view_as(p).clone()
+            offset += n
+
+    def mean(self, values: torch.Tensor) -> torch.Tensor:
+        """``values`` averaged over the ranks (the logged losses)."""
+        if self.world == 1:
+            return values
+        import torch.distributed as dist
+
+        values = values.clone()
+        dist.all_reduce(values)
+        return values / self.world
+
+    def check_same_weights(self, params: list[torch.nn.Parameter], step: int) -> None:
+        """``RuntimeError`` unless every rank holds the same weights (their exact sums)."""
+        if self.world == 1:
+            return
+        import torch.distributed as dist
+
+        with torch.no_grad():
+            local = torch.stack([p.detach().double().sum() for p in params]).cpu()
+        sums = [torch.empty_like(local) for _ in range(self.world)]
+        dist.all_gather(sums, local.to(self.device))
+        if any(not torch.equal(sums[0].cpu(), other.cpu()) for other in sums[1:]):
+            raise RuntimeError(f"the ranks' weights differ at step {step}; the run is corrupt")
+
+    def gather_rng(self, rng: np.random.Generator) -> list[dict[str, Any]] | None:
+        """Every rank's generator states, on rank 0 (None for one process)."""
+        if self.world == 1:
+            return None
+        import torch.distributed as dist
+
+        mine = {"numpy": rng.bit_generator.state, "torch_cpu": torch.get_rng_state()}
+        every: list[Any] = [None] * self.world
+        dist.all_gather_object(every, mine)
+        return every
+
+    def barrier(self) -> None:
+        if self.world > 1:
+            import torch.distributed as dist
+
+            dist.barrier()
 
 
 def _check_dataset(policy: Policy, dataset: TrainDataset) -> None:
@@ -257,8 +387,10 @@ def _save_state(
     config: TrainConfig,
     step: int,
     history: list[dict[str, float]],
+    rank_rngs: list[dict[str, Any]] | None = None,
 ) -> None:
-    """Write the EMA checkpoint and the full training state as one atomic directory swap."""
+    """Write the EMA checkpoint and the full training state as one atomic directory swap
+    (``rank_rngs``: the other ranks' generator states of a multi-process run)."""
     opt = optimizer.state_dict()
     opt_tensors = {
         f"{i}.{name}": value.detach().cpu().contiguous()
@@ -270,6 +402,9 @@ def _save_state(
         for g in opt["param_groups"]
     ]
     rng_tensors = {"torch_cpu": torch.get_rng_state()}
+    for r, entry in enumerate(rank_rngs or []):
+        if r > 0:
+            rng_tensors[f"torch_cpu_rank{r}"] = entry["torch_cpu"]
     if torch.cuda.is_available() and torch.cuda.is_initialized():
         rng_tensors["torch_cuda"] = torch.stack(torch.cuda.get_rng_state_all())
     state = {
@@ -285,6 +420,8 @@ def _save_state(
         },
         "optimizer_param_groups": groups,
         "numpy_rng": rng.bit_generator.state,
+        "world_size": len(rank_rngs) if rank_rngs else 1,
+        "numpy_rng_ranks": [e["numpy"] for e in rank_rngs[1:]] if rank_rngs else [],
         "history": history,
     }
 
@@ -309,7 +446,9 @@ def _load_state(
     optimizer: torch.optim.Optimizer,
     rng: np.random.Generator,
     config: TrainConfig,
+    ranks: Ranks | None = None,
 ) -> tuple[int, list[dict[str, float]]]:
+    ranks = ranks or Ranks()
     sd = out / STATE_DIR
     state_path = sd / "state.json"
     if not state_path.is_file():
@@ -329,6 +468,12 @@ def _load_state(
             f"{out} holds a {state.get('policy_type')!r} run with config "
             f"{state.get('policy_config')}; it cannot resume into this {policy.name!r} policy with "
             f"config {policy.config.to_dict()}"
+        )
+    saved_world = int(state.get("world_size", 1))
+    if saved_world != ranks.world:
+        raise ValueError(
+            f"cannot resume {out}: it was trained by {saved_world} process(es), this run has "
+            f"{ranks.world}; resume with the same number of processes (--nproc {saved_world})"
         )
     saved = state["train_config"]
     now = config.to_dict()
@@ -356,8 +501,12 @@ def _load_state(
         group["betas"] = tuple(group["betas"])
     optimizer.load_state_dict({"state": opt_state, "param_groups": groups})
     rng_state = read_safetensors(sd / "rng.safetensors", "RNG state")
-    torch.set_rng_state(rng_state["torch_cpu"])
-    if "torch_cuda" in rng_state and torch.cuda.is_available():
+    if ranks.rank == 0:
+        torch.set_rng_state(rng_state["torch_cpu"])
+        rng.bit_generator.state = state["numpy_rng"]
+    else:
+        torch.set_rng_state(rng_state[f"torch_cpu_rank{ranks.rank}"])
+        rng.bit_generator.state = state["numpy_rng_ranks"][ranks.rank - 1]
+    if "torch_cuda" in rng_state and torch.cuda.is_available() and ranks.world == 1:
         torch.cuda.set_rng_state_all(list(rng_state["torch_cuda"]))
-    rng.bit_generator.state = state["numpy_rng"]
     return int(state["step"]), list(state["history"])
