@@ -501,7 +501,7 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument(
         "--protocol", default=None,
         help="quickstart | paper | metaworld | kitchen (default: the task's: kitchen for "
-        "vfp/Kitchen-v1, metaworld for Meta-World)",
+        "vfp/Kitchen-v1 and -v2, metaworld for Meta-World)",
     )  # fmt: skip
     c.add_argument("--train-seeds", type=int, default=None)
     c.add_argument("--train-steps", type=int, default=None)

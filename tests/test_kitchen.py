@@ -1,5 +1,5 @@
-"""vfp/Kitchen-v0 and -v1 (wrapped FrankaKitchen-v1), the scripted expert in both action modes,
-DART recording, and Kitchen-layout data."""
+"""vfp/Kitchen-v0, -v1 and -v2 (wrapped FrankaKitchen-v1), the scripted expert in both action
+modes and along v2's task sequences, DART recording, and Kitchen-layout data."""
 
 from __future__ import annotations
 
@@ -438,3 +438,38 @@ def test_evaluation_starts_from_perturbed_starts_when_asked():
     assert result.return_shares == [1.0, 1.0, 1.0, 1.0] and result.episode_returns == [4.0]
     table = format_table({"expert": result}, "tasks / episode")
     assert "| p1 / p2 / p3 / p4 |" in table and "| 1.00 / 1.00 / 1.00 / 1.00 |" in table
+
+
+# --- vfp/Kitchen-v2: v1's env, demos along fixed task sequences -----------------------------
+
+
+def test_v2_demos_follow_the_fixed_task_sequences():
+    from demos.experts.kitchen import TASK_SEQUENCES, KitchenV2Expert
+
+    assert len(set(TASK_SEQUENCES)) == 14 and all(len(set(s)) == 4 for s in TASK_SEQUENCES)
+    assert sorted(s[0] for s in TASK_SEQUENCES) == sorted(TASKS * 2)  # two per first task
+    expert = demos.make_expert("vfp/Kitchen-v2")
+    assert type(expert) is KitchenV2Expert and expert.action_type == "joint_position"
+    assert demos.default_dataset_id("vfp/Kitchen-v2") == "vfp/kitchen/scripted-v2"
+    obs, _ = gym.make("vfp/Kitchen-v2").reset(seed=0)
+    rng, seen = np.random.default_rng(0), set()
+    for mode in range(len(TASKS)):
+        for _ in range(12):
+            assert expert.reset(obs, rng, mode) == mode
+            seen.add(tuple(TASKS[i] for i in expert.order))
+    assert seen == set(TASK_SEQUENCES)
+    v1, orders = demos.make_expert("vfp/Kitchen-v1"), set()  # v1's orders stay random
+    for _ in range(30):
+        v1.reset(obs, rng, 0)
+        orders.add(tuple(v1.order))
+    assert len(orders) > 10
+
+
+def test_v2_expert_completes_its_sequence_with_dart_noise():
+    kwargs = {"action_noise": DART_NOISE}
+    env = gym.make("vfp/Kitchen-v2", **kwargs)
+    expert = demos.make_expert("vfp/Kitchen-v2", kwargs)
+    ep = demos.run_expert_episode(env, expert, seed=1)
+    assert ep.success and ep.rewards.sum() == 4.0
+    assert env.unwrapped._get_info()["completion_order"] == expert.order
+    env.close()

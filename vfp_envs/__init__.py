@@ -54,6 +54,7 @@ register_task("vfp/Pushing-v0", "vfp_envs.pushing:PushingEnv", max_episode_steps
 register_task("vfp/Sorting-v0", "vfp_envs.sorting:SortingEnv")
 register_task("vfp/Kitchen-v0", "vfp_envs.kitchen:KitchenEnv", max_episode_steps=650)
 register_task("vfp/Kitchen-v1", "vfp_envs.kitchen:KitchenV1Env", max_episode_steps=650)
+register_task("vfp/Kitchen-v2", "vfp_envs.kitchen:KitchenV2Env", max_episode_steps=650)
 register_task("vfp/CupsNesting-v0", "vfp_envs.cups:CupsNestingEnv", max_episode_steps=500)
 register_task("vfp/TubesPlacement-v0", "vfp_envs.tubes:TubesPlacementEnv", max_episode_steps=900)
 # Meta-World tasks (one id, the task is ``env_name``); not one of the multi-modal ``ENV_IDS``.
@@ -67,6 +68,7 @@ ENV_IDS = (
     "vfp/Sorting-v0",
     "vfp/Kitchen-v0",
     "vfp/Kitchen-v1",
+    "vfp/Kitchen-v2",
     "vfp/CupsNesting-v0",
     "vfp/TubesPlacement-v0",
 )

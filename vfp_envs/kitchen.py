@@ -236,6 +236,9 @@ class KitchenEnv(ActionNoise, MultiModalTask, gym.Env):
       ``TaskSpec.demo_env_kwargs``: ``action_noise`` of :data:`DART_NOISE` rad on the arm
       targets; datasets ``vfp/kitchen/scripted-v1``). Tasks, observations, rewards, success,
       modes and the 650-step limit are v0's.
+    - v2: the env is v1's; its demos follow 14 fixed task sequences, two per first task
+      (``demos.experts.kitchen.TASK_SEQUENCES``), as the human Kitchen data repeats a few
+      dozen sequences, instead of random 4-of-7 orders (datasets ``vfp/kitchen/scripted-v2``).
     """
 
     metadata: ClassVar[dict[str, Any]] = {"render_modes": ["rgb_array"], "render_fps": 12}
@@ -459,6 +462,19 @@ class KitchenV1Env(KitchenEnv):
         super().__init__(*args, action_type=action_type, **kwargs)
 
 
+class KitchenV2Env(KitchenV1Env):
+    """``vfp/Kitchen-v2``: :class:`KitchenV1Env` (the same observations, actions, dynamics and
+    success), demonstrated by an expert that follows 14 fixed task sequences (see
+    :class:`KitchenEnv`, Version history)."""
+
+    task_spec = TaskSpec(
+        expert="demos.experts.kitchen:KitchenV2Expert",
+        dataset_name="kitchen",
+        demo_env_kwargs={"action_type": "joint_position", "action_noise": DART_NOISE},
+        protocol="kitchen",
+    )
+
+
 def _physics_state(model: mujoco.MjModel, data: mujoco.MjData) -> np.ndarray:
     spec = mujoco.mjtState.mjSTATE_INTEGRATION
     state = np.empty(mujoco.mj_stateSize(model, spec))
@@ -472,6 +488,7 @@ __all__ = [
     "JOINT_LIMITS",
     "KitchenEnv",
     "KitchenV1Env",
+    "KitchenV2Env",
     "OBS_TYPES",
     "SUCCESS_TASKS",
     "TASK_SITES",

@@ -1,4 +1,4 @@
-"""Scripted experts of ``vfp/Kitchen-v0`` and ``vfp/Kitchen-v1``: Cartesian control of the
+"""Scripted experts of ``vfp/Kitchen-v0``, ``-v1`` and ``-v2``: Cartesian control of the
 Franka hand through the arm Jacobian, one primitive per task, joint-space transits between
 tasks; joint-velocity or joint-position actions."""
 
@@ -360,14 +360,18 @@ class KitchenExpert(ScriptedExpert):
         if self.fixed_order is not None and self.fixed_order[0] == self.mode:
             self.order = self.fixed_order
         else:
-            rest = [t for t in range(len(TASKS)) if t != self.mode]
-            picks = rng.permutation(rest)[: self.num_tasks - 1]
-            self.order = (self.mode, *(int(t) for t in picks))
+            self.order = self._draw_order(rng)
         self.arm.observe(obs)
         self.q_start = self.arm.q.copy()
         self.jitter = rng.uniform(-PREGRASP_JITTER, PREGRASP_JITTER, (len(self.order), 3))
         self.obs = obs
         self._script = self._run()
+
+    def _draw_order(self, rng: np.random.Generator) -> tuple[int, ...]:
+        """The episode's tasks after the first (``self.mode``): distinct, at random."""
+        rest = [t for t in range(len(TASKS)) if t != self.mode]
+        picks = rng.permutation(rest)[: self.num_tasks - 1]
+        return (self.mode, *(int(t) for t in picks))
 
     def act(self, obs: np.ndarray) -> np.ndarray:
         self.obs = np.asarray(obs, dtype=np.float64)
@@ -541,9 +545,49 @@ class KitchenV1Expert(KitchenExpert):
         super().__init__(order, num_tasks, action_type, obs_type)
 
 
+#: The task sequences ``vfp/Kitchen-v2``'s demos are drawn from: two per first task, 14 in
+#: all, among them the D4RL orders (microwave, kettle, bottom burner, light switch) and
+#: (microwave, kettle, light switch, slide cabinet). The human Kitchen demonstrations
+#: Diffusion Policy and VFP report on were recorded as named task sequences, not uniformly
+#: random orders; random 4-of-7 orders (840 of them) leave 200 demos with about one demo per
+#: sequence, too few for a policy to learn the later tasks from (docs/results/kitchen.md).
+#: The sequences avoid the slide cabinet after the hinge door (the open door is in the way).
+TASK_SEQUENCES: tuple[tuple[str, ...], ...] = (
+    ("microwave", "kettle", "bottom burner", "light switch"),
+    ("microwave", "kettle", "light switch", "slide cabinet"),
+    ("kettle", "microwave", "light switch", "slide cabinet"),
+    ("kettle", "bottom burner", "top burner", "slide cabinet"),
+    ("light switch", "slide cabinet", "microwave", "kettle"),
+    ("light switch", "top burner", "bottom burner", "hinge cabinet"),
+    ("slide cabinet", "hinge cabinet", "microwave", "kettle"),
+    ("slide cabinet", "top burner", "bottom burner", "light switch"),
+    ("hinge cabinet", "microwave", "kettle", "top burner"),
+    ("hinge cabinet", "kettle", "bottom burner", "top burner"),
+    ("bottom burner", "top burner", "light switch", "slide cabinet"),
+    ("bottom burner", "kettle", "microwave", "hinge cabinet"),
+    ("top burner", "bottom burner", "light switch", "slide cabinet"),
+    ("top burner", "microwave", "kettle", "hinge cabinet"),
+)
+
+
+class KitchenV2Expert(KitchenV1Expert):
+    """:class:`KitchenV1Expert` for ``vfp/Kitchen-v2``: each demo follows one of
+    :data:`TASK_SEQUENCES` (of the two that start with the episode's mode, one at random)
+    instead of a random order. ``order`` still fixes the whole sequence when given."""
+
+    env_id = "vfp/Kitchen-v2"
+
+    def _draw_order(self, rng: np.random.Generator) -> tuple[int, ...]:
+        options = [s for s in _SEQUENCE_INDICES if s[0] == self.mode]
+        return options[int(rng.integers(len(options)))]
+
+
 def _task_index(task: str | int) -> int:
     if isinstance(task, int | np.integer) and 0 <= task < len(TASKS):
         return int(task)
     if task in TASKS:
         return TASKS.index(task)
     raise ValueError(f"unknown Kitchen task {task!r}; expected one of {list(TASKS)} (or 0..6)")
+
+
+_SEQUENCE_INDICES = tuple(tuple(_task_index(t) for t in seq) for seq in TASK_SEQUENCES)
