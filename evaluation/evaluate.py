@@ -309,8 +309,9 @@ def _evaluate_one(
 
     start = time.perf_counter()
     num_envs = max(1, min(num_envs or min(8, n_episodes), n_episodes))
-    if vectorization_mode is None:
-        vectorization_mode = "async" if (os.cpu_count() or 1) > 1 and num_envs > 1 else "sync"
+    if vectorization_mode is None:  # the task's, measured (docs/scaling.md)
+        declared = vfp_envs.task_spec(env_id).vectorization_mode
+        vectorization_mode = declared if num_envs > 1 and (os.cpu_count() or 1) > 1 else "sync"
     is_expert = isinstance(policy, str) and policy == "expert"
     if not is_expert:
         policy, default_name = _resolve(policy)
@@ -426,7 +427,8 @@ def _rollouts(env, agent, n_episodes, seed, per_context, progress, label, option
         ended = np.zeros(n, dtype=bool)
         for i in range(n):
             j = int(slot[i])
-            if j >= n_episodes:
+            if j >= n_episodes:  # idle: never recorded, but reset when its episode ends
+                ended[i] = bool(terminated[i] or truncated[i])
                 continue
             ep = live[j]
             ep["obs"].append(obs[i])
@@ -446,9 +448,9 @@ def _rollouts(env, agent, n_episodes, seed, per_context, progress, label, option
                 bar.update(1)
                 slot[i] = next_episode
                 next_episode += 1
-                ended[i] = (
-                    True  # idle envs are reset too: DISABLED autoreset forbids stepping a done env
-                )
+                # Reset even when no episode is left for it: with autoreset DISABLED a done
+                # env must not be stepped again.
+                ended[i] = True
         if ended.any():
             reset_seeds = [
                 seed + int(slot[i]) // per_context if ended[i] and slot[i] < n_episodes else None

@@ -7,8 +7,9 @@ from pathlib import Path
 from evaluation.compare import CompareConfig, CompareReport, compare
 
 QUICKSTART_ENV = "vfp/Avoiding-v0"
-#: Worker processes of the local executor for the quickstart's three cells.
-QUICKSTART_WORKERS = 1
+#: Worker processes of the local executor for the quickstart's three cells: side by side on
+#: 2 cores they finish 1.6x sooner than one after another (docs/scaling.md).
+QUICKSTART_WORKERS = 3
 
 
 def quickstart(

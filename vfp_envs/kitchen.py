@@ -251,7 +251,11 @@ class KitchenEnv(ActionNoise, MultiModalTask, gym.Env):
     #: The evaluator's mode statistics (entropy over the first task) count every episode that
     #: completed a task, not only successful ones (a first task is a choice made either way).
     modes_need_success = False
-    task_spec = TaskSpec(expert="demos.experts.kitchen:KitchenExpert", dataset_name="kitchen")
+    task_spec = TaskSpec(
+        expert="demos.experts.kitchen:KitchenExpert",
+        dataset_name="kitchen",
+        vectorization_mode="async",  # a ~2 ms step: workers pay (docs/scaling.md)
+    )
     #: DART perturbs the arm entries only.
     noise_axes = tuple(range(7))
 
@@ -456,6 +460,7 @@ class KitchenV1Env(KitchenEnv):
         dataset_name="kitchen",
         demo_env_kwargs={"action_type": "joint_position", "action_noise": DART_NOISE},
         protocol="kitchen",
+        vectorization_mode="async",  # a ~2 ms step: workers pay (docs/scaling.md)
     )
 
     def __init__(self, *args: Any, action_type: str = "joint_position", **kwargs: Any) -> None:
@@ -472,6 +477,7 @@ class KitchenV2Env(KitchenV1Env):
         dataset_name="kitchen",
         demo_env_kwargs={"action_type": "joint_position", "action_noise": DART_NOISE},
         protocol="kitchen",
+        vectorization_mode="async",  # a ~2 ms step: workers pay (docs/scaling.md)
     )
 
 

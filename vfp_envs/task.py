@@ -59,6 +59,9 @@ class TaskSpec:
             context-conditional entropy; 1 for tasks with a fixed start).
         protocol: the training budget ``vfp compare`` uses when none is given
             (a name in ``policies.PROTOCOLS``).
+        vectorization_mode: how the evaluator steps its envs, ``"sync"`` (one process) or
+            ``"async"`` (one subprocess per env), chosen per task by measurement: a light
+            env loses more to inter-process traffic than the parallel steps gain.
     """
 
     expert: str | None = None
@@ -68,6 +71,7 @@ class TaskSpec:
     n_action_steps: int | None = None
     rollouts_per_context: int = 1
     protocol: str = "quickstart"
+    vectorization_mode: str = "sync"
 
     def __post_init__(self) -> None:
         # Own copies: a spec is shared by every instance of its task.
@@ -79,6 +83,10 @@ class TaskSpec:
             raise ValueError(f"n_action_steps={self.n_action_steps!r}; expected an int >= 1")
         if self.rollouts_per_context < 1:
             raise ValueError(f"rollouts_per_context={self.rollouts_per_context!r}; expected >= 1")
+        if self.vectorization_mode not in ("sync", "async"):
+            raise ValueError(
+                f"vectorization_mode={self.vectorization_mode!r}; expected 'sync' or 'async'"
+            )
 
     def dataset_id(self, env_id: str, env_kwargs: Mapping[str, Any] | None = None) -> str:
         """The default dataset of ``env_id`` made with ``env_kwargs``:
