@@ -18,6 +18,11 @@ def record(benchmark, key: str) -> None:
         _MEDIANS[key] = stats.stats.median
 
 
+def record_value(key: str, seconds: float) -> None:
+    """Remember a time measured inside the benchmarked call under ``key``."""
+    _MEDIANS[key] = seconds
+
+
 def ratio(name: str, numerator: str, denominator: str, target: float | None = None) -> None:
     """Print ``numerator / denominator`` (of recorded medians) at the end of the test run."""
     _RATIOS.append((name, numerator, denominator, target))
