@@ -4,6 +4,7 @@ velocities, v1 in absolute joint positions."""
 
 from __future__ import annotations
 
+import dataclasses
 from pathlib import Path
 from typing import Any, ClassVar
 
@@ -472,12 +473,8 @@ class KitchenV2Env(KitchenV1Env):
     success), demonstrated by an expert that follows 14 fixed task sequences (see
     :class:`KitchenEnv`, Version history)."""
 
-    task_spec = TaskSpec(
-        expert="demos.experts.kitchen:KitchenV2Expert",
-        dataset_name="kitchen",
-        demo_env_kwargs={"action_type": "joint_position", "action_noise": DART_NOISE},
-        protocol="kitchen",
-        vectorization_mode="async",  # a ~2 ms step: workers pay (docs/scaling.md)
+    task_spec = dataclasses.replace(
+        KitchenV1Env.task_spec, expert="demos.experts.kitchen:KitchenV2Expert"
     )
 
 
