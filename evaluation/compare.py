@@ -189,7 +189,8 @@ def compare_cells(
     out: Path,
 ) -> list[Cell]:
     """The grid of a comparison: one cell per policy and training seed (train, then evaluate
-    on the shared seeds), or one per given checkpoint."""
+    on the shared seeds), or one per given checkpoint; seed by seed, so that the first cells
+    done compare every policy."""
     cells = []
     for name in cfg.policies:
         evaluation = {
@@ -214,7 +215,7 @@ def compare_cells(
             cells.append(
                 Cell(key, str(out / "cells" / key), name, k, ckpt, env_id, evaluation, train)
             )
-    return cells
+    return sorted(cells, key=lambda cell: cell.seed)
 
 
 def write_plots(

@@ -13,16 +13,19 @@ shared seeds. The cells go through one :class:`Executor`:
 Every cell writes its checkpoint and then its result (``result.json`` and ``episodes.npz``,
 ``vfp compare`` puts them in ``<out>/cells/<key>/``) atomically. Rerunning an interrupted grid
 into the same place reads back the cells whose result was written with the same specification
-and runs only the others. Training and evaluation are deterministic on the CPU whatever the
-thread count, so the merged results equal a sequential run's; only the measured times
-(latency, wall time) differ, and the driver re-measures every policy's latency itself, one
-after the other, after the grid.
+and runs only the others; a cell interrupted while training continues from its last training
+checkpoint (the trainer's exact resume) when that run was started for the same specification
+(``cell.json`` in the checkpoint directory records it). Training and evaluation are
+deterministic on the CPU whatever the thread count, so the merged results equal a sequential
+run's; only the measured times (latency, wall time) differ, and the driver re-measures every
+policy's latency itself, one after the other, after the grid.
 """
 
 from __future__ import annotations
 
 import json
 import os
+import shutil
 import time
 from collections.abc import Callable, Iterator, Sequence
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
@@ -123,18 +126,39 @@ def run_cell(cell: Cell, progress: bool = False, threads: int | None = None) -> 
 
     if threads is not None:
         torch.set_num_threads(threads)
-    t0 = time.perf_counter()
+    train_s = None
     if cell.train_kwargs is not None:
-        train_policy(
+        trained, _ = train_policy(
             cell.policy, out=cell.checkpoint, seed=cell.seed, progress=progress,
-            env_id=cell.env_id, **cell.train_kwargs,
+            env_id=cell.env_id, resume=_prepare_training(cell), **cell.train_kwargs,
         )  # fmt: skip
+        train_s = trained.train_seconds  # all of it, when the training was resumed
     t1 = time.perf_counter()
     result = evaluate(cell.checkpoint, cell.env_id, progress=progress, **cell.eval_kwargs)
-    timings = {"train_s": t1 - t0 if cell.train_kwargs is not None else None}
-    timings["eval_s"] = time.perf_counter() - t1
+    timings = {"train_s": train_s, "eval_s": time.perf_counter() - t1}
     atomic_write_dir(cell.result_dir, lambda tmp: _write_result(tmp, cell, result, timings))
     return cell.result_dir
+
+
+CELL_RECORD = "cell.json"
+
+
+def _prepare_training(cell: Cell) -> bool:
+    """Whether the cell's training continues an interrupted run of the same specification
+    (its checkpoint directory holds a training state and ``cell.json`` equal to the cell's);
+    otherwise clear what another specification left there and record this one."""
+    from policies.trainer import STATE_DIR
+
+    ckpt = Path(cell.checkpoint)
+    record = ckpt / CELL_RECORD
+    if (ckpt / STATE_DIR / "state.json").is_file() and record.is_file():
+        if json.loads(record.read_text()) == cell.spec():
+            return True
+    if ckpt.exists():
+        shutil.rmtree(ckpt)
+    ckpt.mkdir(parents=True)
+    record.write_text(json.dumps(cell.spec(), indent=1) + "\n")
+    return False
 
 
 def _write_result(directory: Path, cell: Cell, result: EvalResult, timings: dict) -> None:

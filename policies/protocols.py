@@ -61,11 +61,15 @@ PROTOCOLS = {
     # quickstart's steps per policy (the same 12 : 8 : 7 split) so a group of tasks fits a CPU.
     "metaworld": Protocol("metaworld", n_demos=10, train_steps=6000, train_seeds=1,
                           n_eval_episodes=20, policy_steps={"fp": 4000, "vfp": 3500}),
-    # Kitchen (vfp/Kitchen-v1, -v2): four tasks in a row need longer training than the
+    # Kitchen (vfp/Kitchen-v1): four tasks in a row need longer training than the
     # quickstart's; the same 12 : 8 : 7 split, DP ~25 min at one thread on a 2-core machine
     # (docs/results/kitchen.md).
     "kitchen": Protocol("kitchen", n_demos=200, train_steps=40000, train_seeds=2,
                         n_eval_episodes=100, policy_steps={"fp": 27000, "vfp": 23000}),
+    # vfp/Kitchen-v2's: twice "kitchen"'s steps, where Diffusion Policy first completes all
+    # four tasks in half of the episodes (docs/results/kitchen.md).
+    "kitchen-long": Protocol("kitchen-long", n_demos=200, train_steps=80000, train_seeds=2,
+                             n_eval_episodes=100, policy_steps={"fp": 54000, "vfp": 46000}),
 }  # fmt: skip
 
 

@@ -25,6 +25,7 @@ import json
 import logging
 import math
 import os
+import time
 import warnings
 from pathlib import Path
 from typing import Any, Protocol
@@ -136,7 +137,8 @@ def train(
 ) -> Policy:
     """Train ``policy`` on ``dataset`` and return its EMA copy in eval mode.
 
-    The returned policy carries ``train_history``: one dict per log point with ``step``, ``lr``,
+    The returned policy carries ``train_seconds`` (the optimisation loop's wall time, summed
+    over a resumed run's parts) and ``train_history``: one dict per log point with ``step``, ``lr``,
     ``loss`` and the policy's loss terms (window means, over every rank). In a multi-process
     run (see the module docstring) ranks other than 0 return the trained, not the EMA, weights.
     Seeds ``torch`` globally from ``config.seed`` at the start of a fresh run (seed before
@@ -178,9 +180,11 @@ def train(
     warmup = config.effective_warmup
     rng = np.random.default_rng(ranks.seed(config.seed))
     per_rank = config.batch_size // ranks.world
-    step, history = 0, []
+    step, history, seconds_before = 0, [], 0.0
     if resume:
-        step, history = _load_state(Path(out), policy, ema, optimizer, rng, config, ranks)
+        step, history, seconds_before = _load_state(
+            Path(out), policy, ema, optimizer, rng, config, ranks
+        )
     else:
         torch.manual_seed(ranks.seed(config.seed))
 
@@ -193,6 +197,7 @@ def train(
     )
     window: torch.Tensor | None = None
     window_len, keys = 0, ["loss"]
+    started = time.perf_counter()
     while step < config.steps:
         idx = rng.integers(0, len(dataset), size=per_rank)
         batch = {
@@ -235,14 +240,17 @@ def train(
             ranks.check_same_weights(params, step)
             rank_rngs = ranks.gather_rng(rng)
             if ranks.main:
+                seconds = seconds_before + time.perf_counter() - started
                 _save_state(
-                    Path(out), policy, ema, optimizer, rng, config, step, history, rank_rngs
-                )
+                    Path(out), policy, ema, optimizer, rng, config, step, history, rank_rngs,
+                    seconds,
+                )  # fmt: skip
             ranks.barrier()
     bar.close()
     if not ranks.main:  # the EMA lives on rank 0; the others return the trained weights
         ema.load_state_dict(policy.state_dict())
     ema.train_history = history
+    ema.train_seconds = seconds_before + time.perf_counter() - started
     return ema
 
 
@@ -388,9 +396,11 @@ def _save_state(
     step: int,
     history: list[dict[str, float]],
     rank_rngs: list[dict[str, Any]] | None = None,
+    seconds: float = 0.0,
 ) -> None:
     """Write the EMA checkpoint and the full training state as one atomic directory swap
-    (``rank_rngs``: the other ranks' generator states of a multi-process run)."""
+    (``rank_rngs``: the other ranks' generator states of a multi-process run; ``seconds``: the
+    training time so far)."""
     opt = optimizer.state_dict()
     opt_tensors = {
         f"{i}.{name}": value.detach().cpu().contiguous()
@@ -423,6 +433,7 @@ def _save_state(
         "world_size": len(rank_rngs) if rank_rngs else 1,
         "numpy_rng_ranks": [e["numpy"] for e in rank_rngs[1:]] if rank_rngs else [],
         "history": history,
+        "train_seconds": seconds,
     }
 
     def write(tmp: Path) -> None:
@@ -447,7 +458,7 @@ def _load_state(
     rng: np.random.Generator,
     config: TrainConfig,
     ranks: Ranks | None = None,
-) -> tuple[int, list[dict[str, float]]]:
+) -> tuple[int, list[dict[str, float]], float]:
     ranks = ranks or Ranks()
     sd = out / STATE_DIR
     state_path = sd / "state.json"
@@ -509,4 +520,4 @@ def _load_state(
         rng.bit_generator.state = state["numpy_rng_ranks"][ranks.rank - 1]
     if "torch_cuda" in rng_state and torch.cuda.is_available() and ranks.world == 1:
         torch.cuda.set_rng_state_all(list(rng_state["torch_cuda"]))
-    return int(state["step"]), list(state["history"])
+    return int(state["step"]), list(state["history"]), float(state.get("train_seconds", 0.0))

@@ -104,7 +104,7 @@ def test_a_killed_driver_resumes_with_only_the_missing_cells(
     )
     driver = subprocess.Popen([sys.executable, "-c", script], cwd=Path(__file__).parents[1])
     first = out / "cells" / "dp-seed0" / "result.json"
-    deadline = time.monotonic() + 300
+    deadline = time.monotonic() + 900  # generous: a loaded machine is slow
     while not first.exists() and driver.poll() is None and time.monotonic() < deadline:
         time.sleep(0.2)
     assert first.exists(), "the driver wrote no cell before the deadline"
@@ -181,3 +181,60 @@ def test_a_cell_result_is_reused_only_for_its_own_specification(tmp_path, avoidi
     assert load_result(cell.result_dir, other) is None  # another budget: not this result
     record = json.loads((Path(cell.result_dir) / "result.json").read_text())
     assert record["cell"]["train_kwargs"]["steps"] == 3
+
+
+def _avoiding_cell(root: Path, dataset: str, steps: int):
+    from evaluation.grid import Cell
+
+    return Cell(
+        "dp", str(root / "cells" / "dp"), "dp", 0, str(root / "ckpt"), "vfp/Avoiding-v0",
+        {"n_episodes": 2, "seed": 10_000, "name": "dp"},
+        {"dataset_id": dataset, "steps": steps},
+    )  # fmt: skip
+
+
+@pytest.mark.slow
+def test_a_cell_killed_while_training_continues_from_its_last_checkpoint(
+    tmp_path, avoiding_dataset
+):
+    from evaluation.grid import _prepare_training, load_result, run_cell
+
+    steps = 120
+    whole = _avoiding_cell(tmp_path / "whole", avoiding_dataset, steps)
+    run_cell(whole)
+    cell = _avoiding_cell(tmp_path / "killed", avoiding_dataset, steps)
+    script = (  # the same cell, saving its training state every 2 steps, killed mid-training
+        "import functools\nimport policies.protocols as p\nfrom evaluation.grid import run_cell\n"
+        "from tests.test_grid import _avoiding_cell\nfrom pathlib import Path\n"
+        "p.TrainConfig = functools.partial(p.TrainConfig, checkpoint_every=2)\n"
+        f"run_cell(_avoiding_cell(Path({str(tmp_path / 'killed')!r}), {avoiding_dataset!r}, "
+        f"{steps}))\n"
+    )
+    worker = subprocess.Popen([sys.executable, "-c", script], cwd=Path(__file__).parents[1])
+    state = Path(cell.checkpoint) / "train_state" / "state.json"
+    deadline = time.monotonic() + 120
+    step = 0
+    while step < 20 and worker.poll() is None and time.monotonic() < deadline:
+        time.sleep(0.05)
+        try:
+            step = json.loads(state.read_text())["step"]
+        except (FileNotFoundError, json.JSONDecodeError):
+            pass
+    worker.send_signal(signal.SIGKILL)
+    worker.wait()
+    step = json.loads(state.read_text())["step"]
+    assert 0 < step < steps and not Path(cell.result_dir).exists()
+
+    run_cell(cell)  # continues from `step` (checkpoint_every may change on resume)
+    assert json.loads(state.read_text())["step"] == steps
+    resumed, uninterrupted = load_result(cell.result_dir), load_result(whole.result_dir)
+    assert resumed.result.episode_success == uninterrupted.result.episode_success
+    assert resumed.train_s > 0  # both parts of the training
+    weights = [load_file(Path(c.checkpoint) / "model.safetensors") for c in (cell, whole)]
+    assert all((weights[0][k] == weights[1][k]).all() for k in weights[1])
+
+    assert _prepare_training(cell)  # the same spec: a rerun would continue (here: no step left)
+    other = _avoiding_cell(tmp_path / "killed", avoiding_dataset, steps + 1)
+    assert not _prepare_training(other)  # another budget: the old run is cleared, not resumed
+    assert not state.exists()
+    assert json.loads((Path(cell.checkpoint) / "cell.json").read_text()) == other.spec()

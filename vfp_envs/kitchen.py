@@ -474,7 +474,9 @@ class KitchenV2Env(KitchenV1Env):
     :class:`KitchenEnv`, Version history)."""
 
     task_spec = dataclasses.replace(
-        KitchenV1Env.task_spec, expert="demos.experts.kitchen:KitchenV2Expert"
+        KitchenV1Env.task_spec,
+        expert="demos.experts.kitchen:KitchenV2Expert",
+        protocol="kitchen-long",
     )
 
 

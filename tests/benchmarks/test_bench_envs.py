@@ -1,4 +1,11 @@
-"""Env stepping speed vs a raw MuJoCo loop of the same model, and demo generation speed."""
+"""Env stepping speed vs a raw MuJoCo loop of the same model, and demo generation speed.
+
+The env-overhead ratios (target: every env at >= 0.8 of its raw loop, a wrapper at >= 0.9 of
+the env it wraps) come from :func:`test_env_overhead_ratio`: the env and its baseline timed in
+alternation, the baseline replaying the very controls and resets of the env's own run, so that
+both sides simulate the same states. MuJoCo steps on one thread, so torch's thread count does
+not enter these ratios.
+"""
 
 from __future__ import annotations
 
@@ -9,7 +16,7 @@ import pytest
 
 import demos
 import vfp_envs
-from tests.benchmarks.conftest import rate, ratio, record
+from tests.benchmarks.conftest import interleave, rate, ratio, record
 
 STEPS = 2000
 #: Env steps/s targets per core (issues): the box tasks must stay fast enough for evaluation.
@@ -22,8 +29,8 @@ def _actions(space: gym.spaces.Box) -> np.ndarray:
 
 
 #: Envs that wrap another Gymnasium env: their baseline is the wrapped env's own step
-#: (Kitchen-v0 acts in joint velocities, v1 in joint positions).
-WRAPPERS = {"vfp/Kitchen-v0", "vfp/Kitchen-v1"}
+#: (Kitchen-v0 acts in joint velocities, v1 and v2 in joint positions).
+WRAPPERS = {env_id for env_id in vfp_envs.ENV_IDS if env_id.startswith("vfp/Kitchen-")}
 #: Wrapped-env baselines must keep this fraction of their speed (Kitchen: < 10% overhead).
 WRAPPER_TARGET = 0.9
 #: Both sides of a wrapper comparison reset every this many steps: random actions without
@@ -115,13 +122,87 @@ def test_env_step_random_actions(benchmark, env_id):
     benchmark(run)
     record(benchmark, f"env:{env_id}")
     rate(f"{env_id} env steps/s (one core)", f"env:{env_id}", STEPS, STEP_TARGETS.get(env_id))
-    # env speed as a fraction of the baseline = baseline time / env time: >= 0.5 of the raw
-    # MuJoCo loop, >= 0.9 of a wrapped env (the wrapper adds < 10%)
-    wrapper = env_id in WRAPPERS
-    ratio(
-        f"{env_id} env steps/s as a fraction of the {'wrapped env' if wrapper else 'raw loop'}",
-        f"raw:{env_id}", f"env:{env_id}", WRAPPER_TARGET if wrapper else 0.5,
-    )  # fmt: skip
+    env.close()
+
+
+#: Env steps per second as a fraction of the raw loop replaying the env's controls.
+RAW_TARGET = 0.8
+
+
+def _seeded_run(env: gym.Env, actions: np.ndarray, record_controls: bool = False):
+    """Step ``env`` through ``actions``, resetting with seeds 0, 1, ... at each episode's end;
+    with ``record_controls`` also return every step's controls and the physics state at every
+    reset (what a raw loop needs to simulate the same states)."""
+    model, data = env.model, env.data
+    spec = mujoco.mjtState.mjSTATE_INTEGRATION
+    controls, resets = [], {}
+    episode = 0
+    env.reset(seed=episode)
+    if record_controls:
+        resets[0] = _state(model, data, spec)
+    for i, a in enumerate(actions):
+        _, _, terminated, truncated, _ = env.step(a)
+        if record_controls:
+            controls.append(data.ctrl.copy())
+        if terminated or truncated:
+            episode += 1
+            env.reset(seed=episode)
+            if record_controls:
+                resets[i + 1] = _state(model, data, spec)
+    return np.array(controls), resets
+
+
+def _state(model: mujoco.MjModel, data: mujoco.MjData, spec) -> np.ndarray:
+    state = np.empty(mujoco.mj_stateSize(model, spec))
+    mujoco.mj_getState(model, data, state, spec)
+    return state
+
+
+@pytest.mark.parametrize("env_id", vfp_envs.ENV_IDS)
+def test_env_overhead_ratio(env_id):
+    """The env's step against its baseline, 9 alternating rounds of ``STEPS`` steps: for a
+    MuJoCo env a raw ``mj_step`` loop replaying the env's own controls and resets, for a wrapper
+    the wrapped env's step with the same commands."""
+    env = gym.make(env_id).unwrapped
+    if env_id in WRAPPERS:
+        wrapped = env._kitchen
+        commands = _actions(wrapped.action_space)
+        targets = _env_actions(env_id, env)
+
+        def baseline() -> None:
+            for i, a in enumerate(commands):
+                if i % WRAPPER_EPISODE == 0:
+                    wrapped.reset(seed=0)
+                wrapped.step(a)
+
+        def own() -> None:
+            for i, a in enumerate(targets):
+                if i % WRAPPER_EPISODE == 0:
+                    env.reset(seed=0)
+                env.step(a)
+
+        label, target = "wrapped env", WRAPPER_TARGET
+    else:
+        actions = _actions(env.action_space)
+        controls, resets = _seeded_run(env, actions, record_controls=True)
+        model, data, n = env.model, env.data, env.frame_skip
+        spec = mujoco.mjtState.mjSTATE_INTEGRATION
+
+        def baseline() -> None:
+            for i, c in enumerate(controls):
+                if i in resets:
+                    mujoco.mj_setState(model, data, resets[i], spec)
+                data.ctrl[:] = c
+                mujoco.mj_step(model, data, nstep=n)
+
+        def own() -> None:
+            _seeded_run(env, actions)
+
+        label, target = "raw loop replaying its controls", RAW_TARGET
+    interleave({f"base:{env_id}": baseline, f"own:{env_id}": own}, rounds=9, warmup=1)
+    # env speed as a fraction of the baseline = baseline time / env time
+    ratio(f"{env_id} env steps/s as a fraction of the {label}", f"base:{env_id}",
+          f"own:{env_id}", target)  # fmt: skip
     env.close()
 
 
