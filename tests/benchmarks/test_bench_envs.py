@@ -69,16 +69,18 @@ def test_wrapped_env_step(benchmark, env_id):
     wrapped = gym.make(env_id).unwrapped._kitchen
     actions = _actions(wrapped.action_space)
 
-    def run():
-        for i, a in enumerate(actions):
-            if i % WRAPPER_EPISODE == 0:  # the same episodes as the wrapper's run below
-                wrapped.reset(seed=0)
-            wrapped.step(a)
-
     benchmark.extra_info["steps_per_call"] = STEPS
-    benchmark(run)
+    benchmark(_fixed_episodes, wrapped, actions)  # the same episodes as the wrapper's run
     record(benchmark, f"raw:{env_id}")
     wrapped.close()
+
+
+def _fixed_episodes(env: gym.Env, actions: np.ndarray) -> None:
+    """Step ``env`` through ``actions`` in episodes of ``WRAPPER_EPISODE`` steps from seed 0."""
+    for i, a in enumerate(actions):
+        if i % WRAPPER_EPISODE == 0:
+            env.reset(seed=0)
+        env.step(a)
 
 
 @pytest.mark.parametrize("env_id", MUJOCO_IDS)
@@ -170,16 +172,10 @@ def test_env_overhead_ratio(env_id):
         targets = _env_actions(env_id, env)
 
         def baseline() -> None:
-            for i, a in enumerate(commands):
-                if i % WRAPPER_EPISODE == 0:
-                    wrapped.reset(seed=0)
-                wrapped.step(a)
+            _fixed_episodes(wrapped, commands)
 
         def own() -> None:
-            for i, a in enumerate(targets):
-                if i % WRAPPER_EPISODE == 0:
-                    env.reset(seed=0)
-                env.step(a)
+            _fixed_episodes(env, targets)
 
         label, target = "wrapped env", WRAPPER_TARGET
     else:

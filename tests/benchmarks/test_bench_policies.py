@@ -9,6 +9,8 @@ VFP's prior draw is timed on its own too.
 
 from __future__ import annotations
 
+from contextlib import contextmanager
+
 import numpy as np
 import pytest
 import torch
@@ -51,9 +53,7 @@ BLOCK = {1: 50, 64: 5}
 def test_latency_ratios(batch, threads):
     """Every policy's ``predict_action_chunk`` (and VFP's prior draw) in alternation, 40 rounds
     of a block of predictions each, at ``threads`` torch threads."""
-    before = torch.get_num_threads()
-    torch.set_num_threads(THREADS[threads])
-    try:
+    with _torch_threads(THREADS[threads]):
         calls = {}
         for name in policies.POLICY_NAMES:
             policy = _policy(name).eval()
@@ -62,13 +62,22 @@ def test_latency_ratios(batch, threads):
             if name == "vfp":
                 calls["lat:prior"] = _block(policy.sample_latent, obs, BLOCK[batch])
         interleave({f"{k}:b{batch}:{threads}": f for k, f in calls.items()}, rounds=40)
-    finally:
-        torch.set_num_threads(before)
     b, lat = f"batch {batch}, {THREADS[threads]} thread(s)", f"lat:{{}}:b{batch}:{threads}".format
     ratio(f"{b}: DP latency / VFP latency", lat("dp"), lat("vfp"), 10.0)
     ratio(f"{b}: VFP latency / FP latency", lat("vfp"), lat("fp"), 1.0)
     ratio(f"{b}: VFP latency / FM latency", lat("vfp"), lat("fm"))
     ratio(f"{b}: VFP prior share of latency", lat("prior"), lat("vfp"))
+
+
+@contextmanager
+def _torch_threads(n: int):
+    """torch at ``n`` threads inside the block, the previous count restored after it."""
+    before = torch.get_num_threads()
+    torch.set_num_threads(n)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(before)
 
 
 def _block(fn, obs: torch.Tensor, n: int):
@@ -122,13 +131,9 @@ def _training_step(name: str):
 @pytest.mark.parametrize("threads", list(THREADS))
 def test_training_step_ratios(threads):
     """Every policy's training step in alternation, 20 rounds, at ``threads`` torch threads."""
-    before = torch.get_num_threads()
-    torch.set_num_threads(THREADS[threads])
-    try:
+    with _torch_threads(THREADS[threads]):
         steps = {f"train:{name}:{threads}": _training_step(name) for name in policies.POLICY_NAMES}
         interleave(steps, rounds=20, warmup=3)
-    finally:
-        torch.set_num_threads(before)
     t = f"training step, {THREADS[threads]} thread(s)"
     ratio(f"{t}: VFP / FP", f"train:vfp:{threads}", f"train:fp:{threads}", 1.5)
     ratio(f"{t}: DP / FP", f"train:dp:{threads}", f"train:fp:{threads}")
