@@ -197,6 +197,7 @@ def cmd_eval(args: argparse.Namespace) -> int:
         env_kwargs=_env_kwargs(args.env_kwargs),
         rollouts_per_context=args.rollouts_per_context,
         reset_options=_env_kwargs(args.reset_options),
+        success_steps=args.success_steps,
     )
     print(result.summary())
     out = args.out or Path(ckpts[0]) / "eval.json"
@@ -266,6 +267,7 @@ def cmd_compare(args: argparse.Namespace) -> int:
         device=args.device,
         env_kwargs=_env_kwargs(args.env_kwargs),
         rollouts_per_context=args.rollouts_per_context,
+        success_steps=args.success_steps,
         **_executor_args(args),
     )
     print(compare(config).format())
@@ -282,6 +284,7 @@ def _compare_suite(args: argparse.Namespace, policy_names: list[str]) -> int:
     for flag, value in (
         ("--env", args.env), ("--env-kwargs", args.env_kwargs), ("--dataset", args.dataset),
         ("--checkpoints", args.checkpoints), ("--video", args.video or None),
+        ("--success-steps", args.success_steps),
     ):  # fmt: skip
         if value is not None:
             raise ValueError(f"{flag} cannot be given with --suite: each task sets its own")
@@ -366,6 +369,10 @@ def _add_env_kwargs(parser: argparse.ArgumentParser) -> None:
 CONTEXT_HELP = (
     "rollouts per start context (> 1: also D3IL's context-conditional entropy; "
     "default 1, or the task's own for vfp compare)"
+)
+SUCCESS_STEPS_HELP = (
+    "an episode succeeds when the env's success flag is on in at least N steps (DP3's Adroit "
+    "rule: 21 for the pen, 26 for door, hammer, relocate); default: the flag at its last step"
 )
 
 
@@ -470,6 +477,7 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--n-action-steps", type=int, default=None, help=N_ACT_HELP)
     e.add_argument("--reset-options", nargs="*", metavar="KEY=VALUE",
                    help="options of every reset, e.g. perturb=1.0 (Kitchen)")  # fmt: skip
+    e.add_argument("--success-steps", type=int, default=None, help=SUCCESS_STEPS_HELP)
     e.set_defaults(func=cmd_eval)
 
     pr = sub.add_parser("probe", help="where long-horizon rollouts fail (expert hand-overs)")
@@ -514,6 +522,7 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("--device", default=None)
     _add_env_kwargs(c)
     c.add_argument("--rollouts-per-context", type=int, default=None, help=CONTEXT_HELP)
+    c.add_argument("--success-steps", type=int, default=None, help=SUCCESS_STEPS_HELP)
     _add_executor(c)
     c.set_defaults(func=cmd_compare)
 

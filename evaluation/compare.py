@@ -81,6 +81,9 @@ class CompareConfig:
     """The env's arguments (e.g. Sorting's ``num_boxes``), for the demos and every rollout."""
     rollouts_per_context: int | None = None
     """Rollouts per start context; None: the task's (``TaskSpec.rollouts_per_context``)."""
+    success_steps: int | None = None
+    """An episode succeeds when the env's flag is on in at least this many steps (DP3's Adroit
+    rule); None: the flag at its last step (:func:`evaluation.evaluate.evaluate`)."""
     progress: bool = True
     """Progress bars and per-policy summaries while running."""
     executor: str = "local"
@@ -91,7 +94,9 @@ class CompareConfig:
     """``ray``: the cluster's address (None: ``RAY_ADDRESS``, else a local Ray)."""
 
     def __post_init__(self) -> None:
-        for name in ("train_seeds", "train_steps", "n_episodes", "rollouts_per_context"):
+        for name in (
+            "train_seeds", "train_steps", "n_episodes", "rollouts_per_context", "success_steps"
+        ):  # fmt: skip
             value = getattr(self, name)
             if value is not None and (isinstance(value, bool) or int(value) != value or value < 1):
                 raise ValueError(f"{name}={value!r}; expected an int >= 1 (or None: the default)")
@@ -200,6 +205,8 @@ def compare_cells(
             "rollouts_per_context": rollouts_per_context,
             "name": name,
         }
+        if cfg.success_steps is not None:  # only then: other cells keep their specs
+            evaluation["success_steps"] = cfg.success_steps
         given = list(cfg.checkpoints.get(name) or [])
         for k, ckpt in enumerate(given):
             key = f"{_checkpoint_name(name, k, len(given))}-given"

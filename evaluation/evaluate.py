@@ -63,6 +63,9 @@ class EvalResult:
     """For tasks with ``return_levels`` n: the shares of episodes whose return reached 1..n
     (Kitchen: p1-p4, at least 1, 2, 3, 4 tasks completed); None otherwise."""
     episode_returns: list[float] = field(default_factory=list)
+    success_steps: int | None = None
+    """None: an episode succeeds when the env's flag is on at its last step; N: on at least N
+    of its steps (:func:`evaluate`)."""
     # Not serialised: per-episode data for plots.
     episode_lengths: list[int] = field(default_factory=list, repr=False)
     episode_success: list[bool] = field(default_factory=list, repr=False)
@@ -238,6 +241,7 @@ def evaluate(
     progress: bool = True,
     name: str | None = None,
     reset_options: dict[str, Any] | None = None,
+    success_steps: int | None = None,
 ) -> EvalResult:
     """Evaluate a policy, a checkpoint directory, or a list of them (training seeds) on
     ``env_id``: success (+ Wilson 95% CI), reward, behaviour entropy, modes, lengths, latency,
@@ -250,10 +254,18 @@ def evaluate(
     report ``entropy = None``. ``policy="expert"`` evaluates the task's scripted expert.
     ``reset_options`` go to every ``reset`` (e.g. Kitchen's perturbed starts,
     ``{"perturb": 1.0}``).
+    Success is the env's own flag, ``info["is_success"]`` (Gymnasium's key, every ``vfp/*``
+    env), or ``info["success"]`` for envs that report only that (Meta-World, Adroit, the
+    mazes), at an episode's last step; with ``success_steps`` N instead: on at least N of its
+    steps (DP3's Adroit rule, goal reached on more than 20 steps for the pen: N = 21).
     ``Meta-World/MT1`` (``env_kwargs={"env_name": task}``) is resolved to ``vfp/MetaWorld-v0``.
     """
     if n_episodes <= 0:
         raise ValueError(f"n_episodes must be positive, got {n_episodes}")
+    if success_steps is not None and (
+        isinstance(success_steps, bool) or int(success_steps) != success_steps or success_steps < 1
+    ):
+        raise ValueError(f"success_steps={success_steps!r}; expected an int >= 1 or None")
     import torch
 
     torch.set_flush_denormal(True)  # denormals slow CPU inference many-fold; no effect on GPU
@@ -273,6 +285,7 @@ def evaluate(
                 progress,
                 name,
                 reset_options,
+                success_steps,
             )
             for p in policy
         ]
@@ -289,6 +302,7 @@ def evaluate(
         progress,
         name,
         reset_options or {},
+        success_steps,
     )
 
 
@@ -304,6 +318,7 @@ def _evaluate_one(
     progress,
     name,
     reset_options,
+    success_steps,
 ) -> EvalResult:
     import torch
 
@@ -344,8 +359,9 @@ def _evaluate_one(
         probe.close()
         torch.manual_seed(seed)
         rollouts = _rollouts(
-            env, agent, n_episodes, seed, rollouts_per_context, progress, label, reset_options
-        )
+            env, agent, n_episodes, seed, rollouts_per_context, progress, label, reset_options,
+            success_steps,
+        )  # fmt: skip
     finally:
         env.close()
 
@@ -399,6 +415,7 @@ def _evaluate_one(
         chosen_experts=[r["experts"] for r in rollouts],
         return_shares=shares or None,
         episode_returns=returns,
+        success_steps=success_steps,
     )
 
 
@@ -408,16 +425,33 @@ def _info_at(info: dict[str, Any], key: str, i: int, default: Any) -> Any:
     return default
 
 
-def _rollouts(env, agent, n_episodes, seed, per_context, progress, label, options) -> list[dict]:
+#: Info keys of an env's success flag, in the order they are looked for.
+SUCCESS_KEYS = ("is_success", "success")
+
+
+def _success_at(info: dict[str, Any], i: int) -> bool:
+    for key in SUCCESS_KEYS:
+        if key in info:
+            return bool(_info_at(info, key, i, False))
+    return False
+
+
+def _new_episode(first_obs: np.ndarray) -> dict[str, Any]:
+    return {"obs": [first_obs], "experts": [], "return": 0.0, "flagged": 0}
+
+
+def _rollouts(
+    env, agent, n_episodes, seed, per_context, progress, label, options, success_steps=None
+) -> list[dict]:
     """Run ``n_episodes`` episodes; episode j is reset with seed + j // per_context (and the
-    reset ``options``)."""
+    reset ``options``); success as :func:`evaluate` says."""
     n = env.num_envs
     next_episode = n
     slot = np.arange(n)  # episode running in each env (>= n_episodes: idle)
     seeds = [seed + int(j) // per_context for j in slot]
     obs, _ = env.reset(seed=seeds, options=dict(options))
     agent.reset()
-    live = {j: {"obs": [obs[j]], "experts": [], "return": 0.0} for j in range(n)}
+    live = {j: _new_episode(obs[j]) for j in range(n)}
     done: dict[int, dict] = {}
     bar = tqdm(total=n_episodes, desc=f"eval {label}", unit="ep", disable=not progress)
     while len(done) < n_episodes:
@@ -434,9 +468,13 @@ def _rollouts(env, agent, n_episodes, seed, per_context, progress, label, option
             ep["obs"].append(obs[i])
             ep["return"] += float(reward[i])
             ep["experts"].append(-1 if chosen is None else int(chosen[i]))
+            if success_steps is not None:
+                ep["flagged"] += _success_at(info, i)
             if terminated[i] or truncated[i]:
                 ep.update(
-                    success=bool(_info_at(info, "is_success", i, False)),
+                    success=_success_at(info, i)
+                    if success_steps is None
+                    else ep["flagged"] >= success_steps,
                     mode=int(_info_at(info, "mode", i, -1)),
                     error=_info_at(info, "error", i, None),
                     length=len(ep["experts"]),
@@ -460,7 +498,7 @@ def _rollouts(env, agent, n_episodes, seed, per_context, progress, label, option
             obs = np.where(ended[:, None], new_obs, obs)
             agent.reset(ended)
             for i in np.flatnonzero(ended & (slot < n_episodes)):
-                live[int(slot[i])] = {"obs": [obs[i]], "experts": [], "return": 0.0}
+                live[int(slot[i])] = _new_episode(obs[i])
     bar.close()
     return [done[j] for j in range(n_episodes)]
 
@@ -512,4 +550,5 @@ def combine_seeds(results: Sequence[EvalResult], name: str | None = None) -> Eva
             else None
         ),
         episode_returns=[x for r in results for x in r.episode_returns],
+        success_steps=first.success_steps,
     )

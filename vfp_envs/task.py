@@ -185,17 +185,36 @@ def resolve_env(env_id: str, env_kwargs: Mapping[str, Any] | None = None) -> tup
     """``(registered id, env kwargs)`` for an id as users write it: ``"mypkg:mypkg/Line-v0"``
     imports ``mypkg`` (which registers the task) and becomes ``mypkg/Line-v0``, so datasets and
     results name the task itself; ``Meta-World/MT1`` with ``env_name`` becomes
-    ``vfp/MetaWorld-v0``. Any other id is returned as it is."""
+    ``vfp/MetaWorld-v0``. An id not yet registered is looked up in Gymnasium-Robotics (Adroit,
+    Fetch, the mazes: the envs of Minari's D4RL datasets), so ``AdroitHandPen-v1`` works as
+    written. Any other id is returned as it is."""
     from vfp_envs.metaworld import resolve_env as resolve_metaworld
 
     module, _, name = env_id.rpartition(":")
     if module:  # as gym.make reads it
         importlib.import_module(module)
+    _register_env_packages(name)
     return resolve_metaworld(name, dict(env_kwargs or {}))
+
+
+#: Packages whose env ids users write without a module prefix; imported (which registers their
+#: envs) only when an id is not registered yet.
+ENV_PACKAGES = ("gymnasium_robotics",)
+
+
+def _register_env_packages(name: str) -> None:
+    for package in ENV_PACKAGES:
+        if name in gym.registry:
+            return
+        try:
+            gym.register_envs(importlib.import_module(package))
+        except ImportError:
+            continue
 
 
 def _registered_spec(env_id: str) -> gym.envs.registration.EnvSpec:
     name, _ = resolve_env(env_id) if ":" in env_id else (env_id, None)
+    _register_env_packages(name)
     if name not in gym.registry:
         vfp_ids = sorted(i for i in gym.registry if i.startswith("vfp/"))
         raise ValueError(
