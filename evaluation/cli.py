@@ -257,6 +257,7 @@ def cmd_compare(args: argparse.Namespace) -> int:
         policies=tuple(policy_names),
         protocol=args.protocol,
         train_seeds=args.train_seeds,
+        first_train_seed=args.first_train_seed,
         train_steps=args.train_steps,
         checkpoints=checkpoints,
         video=args.video,
@@ -291,7 +292,8 @@ def _compare_suite(args: argparse.Namespace, policy_names: list[str]) -> int:
     out = args.out if args.out != Path(CompareConfig.out) else Path("runs") / args.suite
     compare_suite(
         args.suite, policies=policy_names, out=out, protocol=args.protocol,
-        train_seeds=args.train_seeds, train_steps=args.train_steps, preset=args.preset,
+        train_seeds=args.train_seeds, first_train_seed=args.first_train_seed,
+        train_steps=args.train_steps, preset=args.preset,
         n_episodes=args.episodes, device=args.device,
         rollouts_per_context=args.rollouts_per_context, **_executor_args(args),
     )  # fmt: skip
@@ -512,6 +514,8 @@ def build_parser() -> argparse.ArgumentParser:
         "kitchen for vfp/Kitchen-v1, kitchen-long for -v2, metaworld for Meta-World)",
     )  # fmt: skip
     c.add_argument("--train-seeds", type=int, default=None)
+    c.add_argument("--first-train-seed", type=int, default=0,
+                   help="train seeds S, S+1, ... (add seeds to an earlier run)")  # fmt: skip
     c.add_argument("--train-steps", type=int, default=None)
     c.add_argument("--checkpoints", nargs="*", metavar="POLICY=DIR[,DIR]")
     c.add_argument("--video", action="store_true", help="write a short mp4 per policy")

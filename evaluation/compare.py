@@ -59,6 +59,9 @@ class CompareConfig:
     """Budget name in ``policies.PROTOCOLS``; None: the task's (``TaskSpec.protocol``)."""
     train_seeds: int | None = None
     """Training seeds per policy; None: the protocol's."""
+    first_train_seed: int = 0
+    """The seeds are ``first_train_seed, first_train_seed + 1, ...``: a later run (another
+    machine, another day) adds seeds without retraining the first ones."""
     train_steps: int | None = None
     """Steps for EVERY policy (equal steps); None: the protocol's per-policy steps."""
     checkpoints: dict[str, list[str]] = field(default_factory=dict)
@@ -100,6 +103,9 @@ class CompareConfig:
             value = getattr(self, name)
             if value is not None and (isinstance(value, bool) or int(value) != value or value < 1):
                 raise ValueError(f"{name}={value!r}; expected an int >= 1 (or None: the default)")
+        seed = self.first_train_seed
+        if isinstance(seed, bool) or int(seed) != seed or seed < 0:
+            raise ValueError(f"first_train_seed={seed!r}; expected an int >= 0")
 
 
 @dataclass
@@ -134,9 +140,9 @@ def _label(name: str) -> str:
     return POLICY_LABELS.get(name, name.rpartition(":")[2])
 
 
-def _checkpoint_name(name: str, seed: int, train_seeds: int) -> str:
+def _checkpoint_name(name: str, seed: int, train_seeds: int, first_seed: int = 0) -> str:
     base = name.replace(":", "-")  # "mypkg.policy:MyPolicy" names a directory too
-    return f"{base}-seed{seed}" if train_seeds > 1 else base
+    return f"{base}-seed{seed}" if train_seeds > 1 or first_seed else base
 
 
 def format_table(results: dict[str, EvalResult], return_label: str | None = None) -> str:
@@ -212,11 +218,15 @@ def compare_cells(
             key = f"{_checkpoint_name(name, k, len(given))}-given"
             cell = Cell(key, str(out / "cells" / key), name, k, str(ckpt), env_id, evaluation)
             cells.append(replace(cell, fingerprint=fingerprint(ckpt)))
-        for k in range(0 if given else proto.train_seeds):
-            key = _checkpoint_name(name, k, proto.train_seeds)
+        first = cfg.first_train_seed
+        for k in range(first, first + (0 if given else proto.train_seeds)):
+            key = _checkpoint_name(name, k, proto.train_seeds, first)
+            # What the training depends on, and no more (not the number of seeds or
+            # rollouts), so that a cell is reused by a grid with more seeds.
             train = {
                 "dataset_id": dataset_id, "steps": proto.steps_for(name), "preset": cfg.preset,
-                "protocol": proto, "device": cfg.device, "overrides": cfg.overrides.get(name),
+                "batch_size": proto.batch_size, "lr": proto.lr, "device": cfg.device,
+                "overrides": cfg.overrides.get(name),
             }  # fmt: skip
             ckpt = str(out / "checkpoints" / key)
             cells.append(
@@ -399,6 +409,7 @@ def finish_compare(plan: ComparePlan, grid: GridRun) -> CompareReport:
         "preset": cfg.preset,
         "train_steps": {n: proto.steps_for(n) for n in cfg.policies if not checkpoints.get(n)},
         "train_seeds": proto.train_seeds,
+        "first_train_seed": cfg.first_train_seed,
         "eval_seed": proto.eval_seed,
         "env_kwargs": env_kwargs,
         "rollouts_per_context": plan.rollouts_per_context,

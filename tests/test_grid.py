@@ -24,10 +24,10 @@ TIMED = {"latency_ms_median", "latency_ms_p95", "wall_time_s"}
 POLICIES = ("dp", "vfp")
 
 
-def _grid(dataset: str, out: Path, **executor) -> dict:
+def _grid(dataset: str, out: Path, seeds: int = 2, **options) -> dict:
     config = CompareConfig(
-        env_id="vfp/Avoiding-v0", policies=POLICIES, train_steps=15, train_seeds=2,
-        n_episodes=4, dataset_id=dataset, out=out, progress=False, **executor,
+        env_id="vfp/Avoiding-v0", policies=POLICIES, train_steps=15, train_seeds=seeds,
+        n_episodes=4, dataset_id=dataset, out=out, progress=False, **options,
     )  # fmt: skip
     return compare(config).record
 
@@ -122,6 +122,23 @@ def test_a_killed_driver_resumes_with_only_the_missing_cells(
 
     again = _grid(avoiding_dataset, out)  # everything finished: nothing runs
     assert again["cells_run"] == [] and _metrics(again) == _metrics(sequential[1])
+
+
+@pytest.mark.slow
+def test_seeds_added_on_another_run_are_the_seeds_of_one_run(
+    sequential, avoiding_dataset, tmp_path
+):
+    """Seed 1 trained alone first (another machine, another day), then both seeds into the
+    same output: only seed 0 is trained, and the results are the one-run grid's."""
+    out = tmp_path / "later"
+    alone = _grid(avoiding_dataset, out, seeds=1, first_train_seed=1)
+    assert sorted(alone["cells_run"]) == ["dp-seed1", "vfp-seed1"]
+    both = _grid(avoiding_dataset, out)
+    assert sorted(both["cells_run"]) == ["dp-seed0", "vfp-seed0"]
+    assert sorted(both["cells_reused"]) == ["dp-seed1", "vfp-seed1"]
+    assert _metrics(both) == _metrics(sequential[1])
+    with pytest.raises(ValueError, match="first_train_seed=-1; expected an int >= 0"):
+        CompareConfig(first_train_seed=-1)
 
 
 @pytest.mark.slow
