@@ -25,7 +25,7 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from policies.common.flow import TIME_SCALE
-from policies.common.nets import SinusoidalPosEmb, mlp
+from policies.common.nets import Mish, SinusoidalPosEmb, mlp
 
 __all__ = [
     "CategoricalPrior",
@@ -190,7 +190,7 @@ class LatentFlowNet(nn.Module):
         self.inp_s = nn.Linear(cond_dim, width, bias=False)
         self.inp_t = nn.Linear(16, width, bias=False)
         self.body = nn.Sequential(
-            nn.Mish(), nn.Linear(width, width), nn.Mish(), nn.Linear(width, latent_dim)
+            Mish(), nn.Linear(width, width), Mish(), nn.Linear(width, latent_dim)
         )
 
     def loss(self, z1: Tensor, s: Tensor) -> Tensor:

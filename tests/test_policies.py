@@ -12,7 +12,7 @@ import torch
 from safetensors.torch import save_file
 
 import policies
-from policies.common.nets import ConditionalUnet1D, FiLMResidualMLP
+from policies.common.nets import CLOSED_FORM_MISH_MIN, ConditionalUnet1D, FiLMResidualMLP, mish
 
 NAMES = policies.POLICY_NAMES
 BC = "tests.external.my_policy:BCPolicy"
@@ -277,6 +277,26 @@ def test_stacked_experts_equal_separate_networks(backbone):
     torch.testing.assert_close(routed, every[route, torch.arange(5)], rtol=1e-5, atol=1e-5)
     # one expert's share: shared encoders + 1/3 of the stacked weights
     assert net.active_parameters() < sum(p.numel() for p in net.parameters())
+
+
+def test_mish_is_torchs_mish_to_float32_rounding_with_its_gradient():
+    """The networks' Mish (closed form on the CPU for large tensors) against ``F.mish`` in
+    float64, values and gradients, over the whole range (incl. saturation and underflow)."""
+    x = torch.linspace(-100.0, 100.0, 200_001)
+    assert x.numel() >= CLOSED_FORM_MISH_MIN
+    x64 = x.double().requires_grad_()
+    torch.nn.functional.mish(x64).sum().backward()
+    xg = x.clone().requires_grad_()
+    y = mish(xg)
+    y.sum().backward()
+    torch.testing.assert_close(
+        y.double(), torch.nn.functional.mish(x64).detach(), rtol=2e-6, atol=2e-6
+    )
+    torch.testing.assert_close(xg.grad.double(), x64.grad, rtol=2e-6, atol=2e-6)
+    with torch.no_grad():
+        assert torch.equal(mish(x), y)  # the same values without autograd
+    small = x[:: x.numel() // 100]
+    assert torch.equal(mish(small), torch.nn.functional.mish(small))
 
 
 @pytest.mark.parametrize("name", NAMES)

@@ -27,10 +27,63 @@ __all__ = [
     "ConditionalUnet1D",
     "ExpertBackbone",
     "FiLMResidualMLP",
+    "Mish",
     "SinusoidalPosEmb",
     "build_backbone",
+    "mish",
     "mlp",
 ]
+
+
+def _tanh_softplus(x: Tensor) -> tuple[Tensor, Tensor]:
+    """``(tanh(softplus(x)), e^x)`` from one ``exp``: with ``n = e^x (e^x + 2) = (1 + e^x)^2 -
+    1``, ``tanh(log(1 + e^x)) = n / (n + 2)``. ``x`` is clamped at 20 for the exponential,
+    where that ratio already rounds to exactly 1."""
+    e = torch.exp(x.clamp(max=20.0))
+    n = e + 2.0
+    n.mul_(e)
+    return n.div_(n + 2.0), e
+
+
+class _ClosedFormMish(torch.autograd.Function):
+    """Mish with its gradient from the values :func:`_tanh_softplus` kept."""
+
+    @staticmethod
+    def forward(ctx, x: Tensor) -> Tensor:
+        t, e = _tanh_softplus(x)
+        ctx.save_for_backward(x, e, t)
+        return x * t
+
+    @staticmethod
+    def backward(ctx, grad: Tensor) -> Tensor:
+        x, e, t = ctx.saved_tensors
+        # d/dx x tanh(sp(x)) = tanh(sp) + x (1 - tanh(sp)^2) sigmoid(x)
+        sigmoid = e / (e + 1.0)
+        d = torch.mul(t, t).neg_().add_(1.0).mul_(sigmoid).mul_(x).add_(t)
+        return d.mul_(grad)
+
+
+#: Below this many elements torch's own kernel is faster than the closed form's few ops.
+CLOSED_FORM_MISH_MIN = 8192
+
+
+def mish(x: Tensor) -> Tensor:
+    """Mish, ``x * tanh(softplus(x))``, the activation of DP's networks. On the CPU, for
+    tensors of at least ``CLOSED_FORM_MISH_MIN`` elements (training batches), it is computed in
+    closed form - a few vectorised element-wise ops, where torch's CPU kernel goes through a
+    much slower ``tanh`` - as accurate as ``F.mish``; otherwise ``F.mish``."""
+    if x.device.type != "cpu" or x.numel() < CLOSED_FORM_MISH_MIN:
+        return F.mish(x)
+    if torch.is_grad_enabled() and x.requires_grad:
+        return _ClosedFormMish.apply(x)
+    return x * _tanh_softplus(x)[0]
+
+
+class Mish(nn.Module):
+    """:func:`mish` as a module, in place of ``nn.Mish``."""
+
+    def forward(self, x: Tensor) -> Tensor:
+        return mish(x)
 
 
 class SinusoidalPosEmb(nn.Module):
@@ -55,7 +108,7 @@ def mlp(in_dim: int, hidden: int, out_dim: int, depth: int = 2) -> nn.Sequential
     layers: list[nn.Module] = []
     d = in_dim
     for _ in range(depth):
-        layers += [nn.Linear(d, hidden), nn.Mish()]
+        layers += [nn.Linear(d, hidden), Mish()]
         d = hidden
     layers.append(nn.Linear(d, out_dim))
     return nn.Sequential(*layers)
@@ -234,9 +287,9 @@ class FiLMResidualMLP(ExpertBackbone):
         self.time_emb = SinusoidalPosEmb(time_embed_dim)
         self.cond_encoder = nn.Sequential(
             nn.Linear(time_embed_dim + cond_dim, 2 * cond_embed_dim),
-            nn.Mish(),
+            Mish(),
             nn.Linear(2 * cond_embed_dim, cond_embed_dim),
-            nn.Mish(),
+            Mish(),
         )
         flat = horizon * action_dim
         self.inp = ExpertLinear(num_experts, flat, width)
@@ -257,9 +310,9 @@ class FiLMResidualMLP(ExpertBackbone):
         shape = (self.width,)
         for j in range(self.depth):
             y = self.lin1[j](F.layer_norm(h, shape), expert)
-            y = F.mish(y * (1.0 + film[2 * j]) + film[2 * j + 1])
+            y = mish(y * (1.0 + film[2 * j]) + film[2 * j + 1])
             h = h + self.lin2[j](y, expert)
-        return self.out(F.mish(F.layer_norm(h, shape)), expert)
+        return self.out(mish(F.layer_norm(h, shape)), expert)
 
     def forward_routed(self, x: Tensor, t: Tensor, cond: Tensor, expert_index: Tensor) -> Tensor:
         """Each sample through its own expert in ONE batched pass: the samples are grouped by
@@ -294,7 +347,7 @@ class _Conv1dBlock(nn.Module):
         self.norm = ExpertGroupNorm(k, n_groups, c_out)
 
     def forward(self, x: Tensor, expert: int | None) -> Tensor:
-        return F.mish(self.norm(self.conv(x, expert), expert))
+        return mish(self.norm(self.conv(x, expert), expert))
 
 
 class _CondResBlock1D(nn.Module):
@@ -363,7 +416,7 @@ class ConditionalUnet1D(ExpertBackbone):
         self.time_encoder = nn.Sequential(
             SinusoidalPosEmb(time_embed_dim),
             nn.Linear(time_embed_dim, 4 * time_embed_dim),
-            nn.Mish(),
+            Mish(),
             nn.Linear(4 * time_embed_dim, time_embed_dim),
         )
         film_dim = time_embed_dim + cond_dim
@@ -391,7 +444,7 @@ class ConditionalUnet1D(ExpertBackbone):
     def forward(self, x: Tensor, t: Tensor, cond: Tensor, expert: int | None = None) -> Tensor:
         batch = x.shape[0]
         n = 1 if expert is not None else self.num_experts  # experts in this pass
-        c = F.mish(torch.cat([self.time_encoder(t), cond], dim=-1))
+        c = mish(torch.cat([self.time_encoder(t), cond], dim=-1))
         h = x.transpose(1, 2)  # [B, A, H]
         if n > 1:
             h = h.repeat(1, n, 1)
