@@ -15,7 +15,7 @@ from typing import Any
 
 import numpy as np
 
-from evaluation.evaluate import EvalResult, combine_seeds
+from evaluation.evaluate import EvalResult, check_int, combine_seeds
 from evaluation.grid import (
     Cell,
     CellResult,
@@ -100,12 +100,9 @@ class CompareConfig:
         for name in (
             "train_seeds", "train_steps", "n_episodes", "rollouts_per_context", "success_steps"
         ):  # fmt: skip
-            value = getattr(self, name)
-            if value is not None and (isinstance(value, bool) or int(value) != value or value < 1):
-                raise ValueError(f"{name}={value!r}; expected an int >= 1 (or None: the default)")
-        seed = self.first_train_seed
-        if isinstance(seed, bool) or int(seed) != seed or seed < 0:
-            raise ValueError(f"first_train_seed={seed!r}; expected an int >= 0")
+            if getattr(self, name) is not None:
+                check_int(name, getattr(self, name), 1, " (or None: the default)")
+        check_int("first_train_seed", self.first_train_seed, 0)
 
 
 @dataclass

@@ -18,6 +18,13 @@ import vfp_envs  # registers the vfp/ ids
 from evaluation.metrics import behaviour_entropy, conditional_behaviour_entropy, wilson_interval
 
 
+def check_int(name: str, value: Any, minimum: int, alternative: str = "") -> None:
+    """``ValueError`` naming ``name`` and its value unless ``value`` is an int (not a bool) of at
+    least ``minimum``; ``alternative`` names what else is accepted (e.g. ``" or None"``)."""
+    if isinstance(value, bool) or int(value) != value or value < minimum:
+        raise ValueError(f"{name}={value!r}; expected an int >= {minimum}{alternative}")
+
+
 class Agent(Protocol):
     """What the evaluator drives: a batched, stateful actor over ``num_envs`` envs."""
 
@@ -262,10 +269,8 @@ def evaluate(
     """
     if n_episodes <= 0:
         raise ValueError(f"n_episodes must be positive, got {n_episodes}")
-    if success_steps is not None and (
-        isinstance(success_steps, bool) or int(success_steps) != success_steps or success_steps < 1
-    ):
-        raise ValueError(f"success_steps={success_steps!r}; expected an int >= 1 or None")
+    if success_steps is not None:
+        check_int("success_steps", success_steps, 1, " or None")
     import torch
 
     torch.set_flush_denormal(True)  # denormals slow CPU inference many-fold; no effect on GPU

@@ -37,7 +37,7 @@ from typing import Any
 import numpy as np
 from tqdm.auto import tqdm
 
-from evaluation.evaluate import EvalResult
+from evaluation.evaluate import EvalResult, check_int
 
 __all__ = [
     "EXECUTORS",
@@ -233,8 +233,7 @@ class LocalExecutor(Executor):
     retries: int = 2
 
     def __post_init__(self) -> None:
-        if isinstance(self.workers, bool) or int(self.workers) != self.workers or self.workers < 1:
-            raise ValueError(f"workers={self.workers!r}; expected an int >= 1")
+        check_int("workers", self.workers, 1)
         self.inline = self.workers == 1
 
     def map(self, cells: Sequence[Cell], progress: bool = True) -> Iterator[int]:
