@@ -218,6 +218,10 @@ def compare_cells(
         first = cfg.first_train_seed
         for k in range(first, first + (0 if given else proto.train_seeds)):
             key = _checkpoint_name(name, k, proto.train_seeds, first)
+            single = _checkpoint_name(name, 0, 1)
+            if k == 0 and not (out / "checkpoints" / key).exists():
+                # A one-seed run's seed 0 (``<policy>``) is this grid's seed 0.
+                key = single if (out / "checkpoints" / single).exists() else key
             # What the training depends on, and no more (not the number of seeds or
             # rollouts), so that a cell is reused by a grid with more seeds.
             train = {

@@ -128,14 +128,17 @@ def test_a_killed_driver_resumes_with_only_the_missing_cells(
 def test_seeds_added_on_another_run_are_the_seeds_of_one_run(
     sequential, avoiding_dataset, tmp_path
 ):
-    """Seed 1 trained alone first (another machine, another day), then both seeds into the
-    same output: only seed 0 is trained, and the results are the one-run grid's."""
+    """Seed 1 trained alone (another machine, another day), then seed 0 alone as a one-seed
+    run, then both seeds into the same output: nothing trains again, and the results are the
+    one-run grid's."""
     out = tmp_path / "later"
     alone = _grid(avoiding_dataset, out, seeds=1, first_train_seed=1)
     assert sorted(alone["cells_run"]) == ["dp-seed1", "vfp-seed1"]
+    zero = _grid(avoiding_dataset, out, seeds=1)
+    assert sorted(zero["cells_run"]) == ["dp", "vfp"]
     both = _grid(avoiding_dataset, out)
-    assert sorted(both["cells_run"]) == ["dp-seed0", "vfp-seed0"]
-    assert sorted(both["cells_reused"]) == ["dp-seed1", "vfp-seed1"]
+    assert both["cells_run"] == []
+    assert sorted(both["cells_reused"]) == ["dp", "dp-seed1", "vfp", "vfp-seed1"]
     assert _metrics(both) == _metrics(sequential[1])
     with pytest.raises(ValueError, match="first_train_seed=-1; expected an int >= 0"):
         CompareConfig(first_train_seed=-1)
