@@ -10,7 +10,8 @@ Reports (a VFP whose posterior decodes well can still fail through its prior sam
 - latent statistics (code usage and perplexity, or per-dimension spread and KL to N(0, I));
 - gate argmax histogram and soft usage, from posterior and from prior latents;
 - alignment with ground-truth modes: normalised mutual information between the argmax expert
-  (or code) and the demo mode, overall and per decision point (for tasks that define one).
+  (or code) and the demo mode, and the windows of each mode per expert, overall and per
+  decision point (for tasks that define one).
 """
 
 from __future__ import annotations
@@ -196,19 +197,20 @@ def diagnose(
             "nmi_expert_mode": normalised_mutual_information(e_post[labelled], modes[labelled]),
             "mi_expert_mode_bits": mutual_information(e_post[labelled], modes[labelled])
             / math.log(2),
+            "experts_per_mode": _experts_per_label(e_post[labelled], modes[labelled], k),
         }
         if latent_labels is not None:
             align["nmi_code_mode"] = normalised_mutual_information(
                 latent_labels[labelled], modes[labelled]
             )
-        per_point = _decision_alignment(env_id, obs[:, -1], modes, e_post)
+        per_point = _decision_alignment(env_id, obs[:, -1], modes, e_post, k)
         if per_point:
             align["per_decision_point"] = per_point
         report["alignment"] = align
     return report
 
 
-def _decision_alignment(env_id, current_obs, modes, experts) -> dict[str, Any] | None:
+def _decision_alignment(env_id, current_obs, modes, experts, num_experts) -> dict[str, Any] | None:
     """NMI between the argmax expert and the *local* decision (e.g. which gap of the next row)
     at each decision point, for tasks that answer ``decision_point(obs, mode)``."""
     if env_id is None:
@@ -233,8 +235,19 @@ def _decision_alignment(env_id, current_obs, modes, experts) -> dict[str, Any] |
             "windows": int(sel.sum()),
             "nmi": normalised_mutual_information(experts[sel], points[sel, 1]),
             "mi_bits": mutual_information(experts[sel], points[sel, 1]) / math.log(2),
+            "experts_per_choice": _experts_per_label(experts[sel], points[sel, 1], num_experts),
         }
     return out
+
+
+def _experts_per_label(experts: np.ndarray, labels: np.ndarray, k: int) -> dict[str, list[int]]:
+    """Windows of each label (mode or choice) per argmax expert: ``{label: [count per expert]}``.
+    An MoE expert sees the latent only through the gate, so at one state its chunk cannot depend
+    on the label: labels that share an expert at a decision are averaged by it."""
+    return {
+        str(int(label)): np.bincount(experts[labels == label], minlength=k).tolist()
+        for label in np.unique(labels)
+    }
 
 
 def format_report(report: dict[str, Any]) -> str:

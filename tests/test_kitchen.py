@@ -48,6 +48,22 @@ def test_two_task_demo_follows_the_asked_order(env):
     assert not infos[-1]["is_success"]  # 2 of the 4 tasks that success needs
 
 
+def test_decision_point_is_the_first_task_until_one_completes():
+    """Kitchen's one decision, the first task, is open exactly while the env reports no task
+    done, in both observation layouts."""
+    import vfp_envs
+
+    for kwargs in ({}, {"obs_type": "positions"}):
+        env = gym.make("vfp/Kitchen-v1", tasks=["light switch", "microwave"], **kwargs)
+        ep = demos.run_expert_episode(env, demos.make_expert("vfp/Kitchen-v1", kwargs), seed=1)
+        task = vfp_envs.task_of(env)
+        points = [task.decision_point(o, ep.demo_mode) for o in ep.observations]
+        undecided = ep.infos["mode"] == -1
+        assert undecided[0] and not undecided[-1]
+        assert points == [(0, ep.demo_mode) if u else (1, -1) for u in undecided]
+        env.close()
+
+
 def test_success_terminates_and_mode_is_the_first_task():
     env = gym.make("vfp/Kitchen-v0", tasks=["light switch", "microwave"])
     assert env.unwrapped.success_tasks == 2 and env.unwrapped.num_modes == 7

@@ -493,6 +493,11 @@ def test_diagnostics_on_the_bimodal_toy():
     prior = report["chunk_error_prior_vs_own_chunk"]["mean"]
     assert post < 0.5 * prior, (post, prior)
     assert report["alignment"]["mi_expert_mode_bits"] > 0.8, report["alignment"]
+    per_mode = report["alignment"]["experts_per_mode"]  # each mode has an expert of its own
+    assert sum(map(sum, per_mode.values())) == 512
+    tops = {mode: int(np.argmax(counts)) for mode, counts in per_mode.items()}
+    assert len(set(tops.values())) == 2, per_mode
+    assert all(max(c) >= 0.9 * sum(c) for c in per_mode.values()), per_mode
     # committed experts: the noise draw moves a chunk far less than the modes' distance (1.6)
     assert report["decode_noise_spread_posterior"]["mean"] < 0.1, report
     assert report["decode_noise_spread_posterior"]["mean"] >= 0

@@ -379,6 +379,23 @@ class KitchenEnv(ActionNoise, MultiModalTask, gym.Env):
             for t in self.tasks
         }
 
+    def decision_point(self, observation: np.ndarray, mode: int) -> tuple[int, int]:
+        """``(0, mode)`` while no task's objects are at their goal in ``observation``, ``(1, -1)``
+        once one is: Kitchen's mode, the first task, is chosen before any task completes (the
+        wrapped env's test: joint offset from the goal under 0.3). ``vfp diagnose`` and
+        ``vfp demos ambiguity`` report the first-task choice under decision 0."""
+        from gymnasium_robotics.envs.franka_kitchen import kitchen_env as wrapped
+
+        obs = np.asarray(observation)
+        # Object joint j of the wrapped qpos (j >= 9) sits at 18 + j - 9 in the full
+        # observation and at 9 + j - 9 in the positions one.
+        offset = (9 if self.obs_type == "positions" else 18) - 9
+        for task in self.tasks:
+            at = obs[wrapped.OBS_ELEMENT_INDICES[task] + offset]
+            if np.linalg.norm(at - wrapped.OBS_ELEMENT_GOALS[task]) < wrapped.BONUS_THRESH:
+                return 1, -1
+        return 0, mode
+
     def hand_to_sites(self) -> dict[str, float]:
         """Distance (m) of the hand (``end_effector`` site) to each task's :data:`TASK_SITES`."""
         hand = self.data.site("end_effector").xpos
