@@ -142,6 +142,17 @@ def _checkpoint_name(name: str, seed: int, train_seeds: int, first_seed: int = 0
     return f"{base}-seed{seed}" if train_seeds > 1 or first_seed else base
 
 
+def _trained_key(out: Path, name: str, seed: int, train_seeds: int, first_seed: int) -> str:
+    """The cell key of a seed to train: :func:`_checkpoint_name`'s, except that seed 0 of a
+    multi-seed grid is a one-seed run's ``<policy>`` where that run left it in ``out``."""
+    key = _checkpoint_name(name, seed, train_seeds, first_seed)
+    single = _checkpoint_name(name, 0, 1)
+    checkpoints = out / "checkpoints"
+    if seed == 0 and not (checkpoints / key).exists() and (checkpoints / single).exists():
+        return single
+    return key
+
+
 def format_table(results: dict[str, EvalResult], return_label: str | None = None) -> str:
     """The paper-style markdown table (Tables II/III): method, NFE, success, entropy, speed;
     with a context-conditional entropy column when the rollouts repeated start contexts, and
@@ -217,11 +228,7 @@ def compare_cells(
             cells.append(replace(cell, fingerprint=fingerprint(ckpt)))
         first = cfg.first_train_seed
         for k in range(first, first + (0 if given else proto.train_seeds)):
-            key = _checkpoint_name(name, k, proto.train_seeds, first)
-            single = _checkpoint_name(name, 0, 1)
-            if k == 0 and not (out / "checkpoints" / key).exists():
-                # A one-seed run's seed 0 (``<policy>``) is this grid's seed 0.
-                key = single if (out / "checkpoints" / single).exists() else key
+            key = _trained_key(out, name, k, proto.train_seeds, first)
             # What the training depends on, and no more (not the number of seeds or
             # rollouts), so that a cell is reused by a grid with more seeds.
             train = {
