@@ -181,13 +181,17 @@ def _torchrun(nproc: int, argv: list[str]) -> int:
 
 
 N_ACT_HELP = "actions executed per plan (default: the checkpoint's)"
+INFER_HELP = (
+    "inference fields of the checkpoint's config, e.g. num_inference_steps=100 (DP) or "
+    "prior_temperature=0.25 (VFP); the weights stay the checkpoint's"
+)
 
 
 def cmd_eval(args: argparse.Namespace) -> int:
     from evaluation.evaluate import evaluate
 
     ckpts = args.checkpoint
-    loaded = [_with_action_steps(c, args.n_action_steps) for c in ckpts]
+    loaded = [_load_for_eval(c, args.n_action_steps, args.set) for c in ckpts]
     result = evaluate(
         loaded if len(loaded) > 1 else loaded[0],
         args.env,
@@ -205,18 +209,19 @@ def cmd_eval(args: argparse.Namespace) -> int:
     return 0
 
 
-def _with_action_steps(checkpoint: str, n_action_steps: int | None):
-    """The checkpoint directory, or with ``n_action_steps`` its policy executing that many
-    actions per plan (the chunk it predicts is unchanged)."""
-    if n_action_steps is None:
+def _load_for_eval(checkpoint: str, n_action_steps: int | None, sets: list[str] | None = None):
+    """The checkpoint directory, or (``--n-action-steps``, ``--set``) its policy with those
+    inference fields changed (the weights, and so the chunk it predicts, are unchanged)."""
+    inference = _overrides(sets)
+    if n_action_steps is not None:
+        inference["n_action_steps"] = n_action_steps
+    if not inference:
         return checkpoint
-    import dataclasses
-
     import policies
 
-    policy = policies.load_policy(checkpoint)
-    policy.config = dataclasses.replace(policy.config, n_action_steps=n_action_steps)
-    policy.name = f"{Path(checkpoint).name} ({n_action_steps} actions per plan)"
+    policy = policies.load_policy(checkpoint, **inference)
+    changed = ", ".join(f"{k}={v}" for k, v in inference.items())
+    policy.name = f"{Path(checkpoint).name} ({changed})"
     return policy
 
 
@@ -224,7 +229,7 @@ def cmd_probe(args: argparse.Namespace) -> int:
     from evaluation.probe import format_probe, probe
 
     report = probe(
-        _with_action_steps(args.checkpoint, args.n_action_steps),
+        _load_for_eval(args.checkpoint, args.n_action_steps, args.set),
         args.env,
         handovers=tuple(args.handover),
         n_episodes=args.episodes,
@@ -477,6 +482,7 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--rollouts-per-context", type=int, default=1, help=CONTEXT_HELP)
     e.add_argument("--out", type=Path, default=None, help="JSON path (default CKPT/eval.json)")
     e.add_argument("--n-action-steps", type=int, default=None, help=N_ACT_HELP)
+    e.add_argument("--set", nargs="*", metavar="FIELD=VALUE", help=INFER_HELP)
     e.add_argument("--reset-options", nargs="*", metavar="KEY=VALUE",
                    help="options of every reset, e.g. perturb=1.0 (Kitchen)")  # fmt: skip
     e.add_argument("--success-steps", type=int, default=None, help=SUCCESS_STEPS_HELP)
@@ -491,6 +497,7 @@ def build_parser() -> argparse.ArgumentParser:
     pr.add_argument("--seed", type=int, default=10_000)
     pr.add_argument("--dataset", default=None, help="Minari id: also off-support distances")
     pr.add_argument("--n-action-steps", type=int, default=None, help=N_ACT_HELP)
+    pr.add_argument("--set", nargs="*", metavar="FIELD=VALUE", help=INFER_HELP)
     pr.add_argument("--max-steps", type=int, default=None, help="time limit (default: the env's)")
     _add_env_kwargs(pr)
     pr.add_argument("--out", type=Path, default=None, help="JSON path (default CKPT/probe.json)")

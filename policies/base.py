@@ -77,6 +77,9 @@ class PolicyConfig:
     #: renames or removes fields raises it and brings older checkpoints up to date in
     #: :meth:`upgrade` (and :meth:`Policy.upgrade_state` for their weights).
     VERSION: ClassVar[int] = 1
+    #: Fields that shape only how actions are drawn from the trained weights (not the weights
+    #: or the training): ``load_policy(path, **fields)`` may set them, e.g. more DDIM steps.
+    INFERENCE_FIELDS: ClassVar[tuple[str, ...]] = ("n_action_steps",)
 
     obs_dim: int
     """Size of one flat observation vector."""
@@ -529,8 +532,11 @@ class Policy(nn.Module, abc.ABC):
         return state
 
     @classmethod
-    def from_pretrained(cls, path: str | os.PathLike) -> Policy:
-        """Load a checkpoint directory; on ``Policy`` itself, whatever kind it holds."""
+    def from_pretrained(cls, path: str | os.PathLike, **inference: Any) -> Policy:
+        """Load a checkpoint directory; on ``Policy`` itself, whatever kind it holds.
+
+        ``inference`` sets fields of the config's ``INFERENCE_FIELDS`` (how actions are drawn,
+        e.g. ``num_inference_steps=100`` for DP); the weights are the checkpoint's."""
         path = Path(path)
         policy_cls, fields, version = _read_config(path)
         trained_on = fields.pop("trained_on", None)
@@ -541,10 +547,18 @@ class Policy(nn.Module, abc.ABC):
                 "use policies.load_policy(path) to load any kind"
             )
         config_class = policy_cls.config_class
+        allowed = config_class.INFERENCE_FIELDS
+        for name in inference:
+            if name not in allowed:
+                raise ConfigError(
+                    f"{name!r} cannot be changed on a trained {kind} policy (it shapes the "
+                    f"weights or the training); fields a loaded {kind} policy may change: "
+                    f"{', '.join(allowed)}"
+                )
         try:
             if version < config_class.VERSION:
                 fields = config_class.upgrade(dict(fields), version)
-            config = config_class.from_dict(fields)
+            config = config_class.from_dict({**fields, **inference})
         except ConfigError as exc:
             raise ConfigError(f"{path / CONFIG_NAME}: {exc}") from exc
         policy = policy_cls(config)
@@ -570,9 +584,10 @@ class SingleNetworkPolicy(Policy):
         return self.config.num_inference_steps
 
 
-def load_policy(path: str | os.PathLike) -> Policy:
-    """Load any saved policy (``config.json`` names its type)."""
-    return Policy.from_pretrained(path)
+def load_policy(path: str | os.PathLike, **inference: Any) -> Policy:
+    """Load any saved policy (``config.json`` names its type); ``inference`` sets fields of its
+    config's ``INFERENCE_FIELDS`` (e.g. ``num_inference_steps=100``, ``prior_temperature=0.25``)."""
+    return Policy.from_pretrained(path, **inference)
 
 
 def _read_config(path: Path) -> tuple[type[Policy], dict[str, Any], int]:

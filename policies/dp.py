@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 from collections.abc import Mapping
-from typing import Any
+from typing import Any, ClassVar
 
 import torch
 import torch.nn.functional as F
@@ -19,6 +19,8 @@ __all__ = ["DiffusionPolicy", "DPConfig"]
 @dataclasses.dataclass
 class DPConfig(PolicyConfig):
     """Diffusion Policy settings (defaults are the reference implementation's)."""
+
+    INFERENCE_FIELDS: ClassVar[tuple[str, ...]] = ("n_action_steps", "num_inference_steps")
 
     num_train_timesteps: int = 100
     """DDPM noise levels used in training."""

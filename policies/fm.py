@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+from typing import ClassVar
 
 import torch
 import torch.nn.functional as F
@@ -17,6 +18,8 @@ __all__ = ["FlowMatchingPolicy", "FMConfig"]
 @dataclasses.dataclass
 class FMConfig(PolicyConfig):
     """Rectified-flow settings."""
+
+    INFERENCE_FIELDS: ClassVar[tuple[str, ...]] = ("n_action_steps", "num_inference_steps")
 
     num_inference_steps: int = 1
     """Euler steps from ``a_0 ~ N(0, I)`` to ``a_1``; equals ``nfe``."""

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+from typing import ClassVar
 
 import torch
 from torch import Tensor
@@ -16,6 +17,8 @@ __all__ = ["FlowPolicy", "FPConfig"]
 @dataclasses.dataclass
 class FPConfig(PolicyConfig):
     """Consistency-FM settings (defaults are FlowPolicy's)."""
+
+    INFERENCE_FIELDS: ClassVar[tuple[str, ...]] = ("n_action_steps", "num_inference_steps")
 
     eps: float = 1e-2
     """Smallest training/inference time: ``t ~ U[eps, 1]``, sampling starts at ``t = eps``."""

@@ -77,6 +77,11 @@ class VFPConfig(PolicyConfig):
     K experts together cost about one FP network and one expert less than FP at inference."""
 
     VERSION: ClassVar[int] = 2
+    INFERENCE_FIELDS: ClassVar[tuple[str, ...]] = (
+        "n_action_steps",
+        "prior_temperature",
+        "prior_steps",
+    )
 
     num_experts: int = 4
     """K flow experts in the MoE decoder."""

@@ -115,6 +115,25 @@ def test_save_load_round_trip_gives_identical_actions(name, tmp_path):
     assert np.allclose(loaded.normalizer.stats()["action"]["max"], 1.0)
 
 
+def test_a_loaded_policy_changes_only_its_inference_fields(tmp_path):
+    """``load_policy(path, num_inference_steps=...)``: more DDIM steps on the same weights
+    (what ``vfp eval --set`` does); a field that shapes the weights is refused by name."""
+    policy = policies.train(tiny("dp"), ToyDataset(), quick(3))
+    path = policy.save_pretrained(tmp_path / "dp")
+    more = policies.load_policy(path, num_inference_steps=3)
+    assert more.nfe == 3 and policy.nfe != 3
+    pairs = zip(policy.parameters(), more.parameters(), strict=True)
+    assert all(torch.equal(a, b) for a, b in pairs)
+    obs = torch.zeros(2, 2, 1)
+    a = policy.predict_action_chunk(obs, generator=torch.Generator().manual_seed(0))
+    b = more.predict_action_chunk(obs, generator=torch.Generator().manual_seed(0))
+    assert not torch.equal(a, b)
+    with pytest.raises(policies.ConfigError, match="mlp_width.*num_inference_steps"):
+        policies.load_policy(path, mlp_width=64)
+    with pytest.raises(policies.ConfigError, match="num_inference_steps=500"):
+        policies.load_policy(path, num_inference_steps=500)
+
+
 def test_checkpoint_from_before_a_field_keeps_its_old_behaviour(tmp_path):
     """A VFP checkpoint written before ``prediction`` and the E step's fields existed loads as
     the velocity experts and random-t E step it was trained with, not as today's defaults."""
