@@ -403,6 +403,9 @@ class Policy(nn.Module, abc.ABC):
                 f"got {type(config).__name__}"
             )
         self.config = config
+        # Fraction of training done, set by the trainer before each step (methods whose loss
+        # follows a schedule read it; 0 outside training).
+        self.train_progress = 0.0
         self.cond_dim = config.n_obs_steps * config.obs_dim
         self.normalizer = Normalizer(config.obs_dim, config.action_dim, stats, config.range_eps)
 

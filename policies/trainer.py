@@ -207,6 +207,7 @@ def train(
         lr = config.lr * lr_factor(step, warmup, config.steps)
         for group in optimizer.param_groups:
             group["lr"] = lr
+        policy.train_progress = step / config.steps
         loss, info = policy(batch)
         optimizer.zero_grad(set_to_none=True)
         loss.backward()

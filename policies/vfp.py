@@ -20,7 +20,9 @@ Training sends each chunk to the experts by one of two schemes (``assignment``):
   ``t = 0``, the inference path, so the choice does not depend on the noise draw). M step:
   ``L = sum_i w_i ||f_i - a_1||^2 + CE(q_phi(k | a, s), k*) + KL(sg q_phi || p_psi) + alpha OT``
   with ``w`` the relaxed winner-take-all weights (``wta_epsilon``): the experts fit their
-  chunks, the posterior learns the responsibilities, the prior learns the posterior.
+  chunks, the posterior learns the responsibilities, the prior learns the posterior. With
+  ``e_step_temperature > 0`` the responsibilities start soft, ``softmax(-err / T)``, and harden
+  as ``T`` is annealed (deterministic annealing instead of hard EM from the first step).
 * ``"gate"`` (paper eq. ``L_total``; also whenever ``"best"`` does not apply): a posterior
   sample's gate routes the chunk (straight-through: the argmax expert forward, as at inference)::
 
@@ -98,6 +100,13 @@ class VFPConfig(PolicyConfig):
     """Expert output: the clean chunk (``"sample"``) or the velocity (``"velocity"``, eq. L_FM)."""
     wta_epsilon: float = 0.05
     """``"best"``: share of the flow loss spread evenly over the non-responsible experts."""
+    e_step_temperature: float = 0.0
+    """``"best"``: start temperature of soft responsibilities ``softmax(-err / T)`` (0: hard EM
+    throughout). ``T`` falls geometrically, 1000-fold, over the first ``e_step_anneal`` of
+    training, then the E step is hard (deterministic annealing: the experts split the chunks at
+    a state one cluster at a time, as ``T`` passes each split's critical temperature)."""
+    e_step_anneal: float = 0.5
+    """``"best"`` with ``e_step_temperature > 0``: fraction of training the annealing lasts."""
     num_codes: int = 16
     """Categorical prior with ``"gate"``: number of codes (``"best"`` uses one per expert)."""
     code_temperature: float = 1.0
@@ -144,6 +153,10 @@ class VFPConfig(PolicyConfig):
         for name in ("code_temperature", "ot_reg", "prior_temperature"):
             if getattr(self, name) <= 0:
                 raise ConfigError(f"{name} must be > 0, got {getattr(self, name)}")
+        if self.e_step_temperature < 0:
+            raise ConfigError(f"e_step_temperature must be >= 0, got {self.e_step_temperature}")
+        if not 0 < self.e_step_anneal <= 1:
+            raise ConfigError(f"e_step_anneal must be in (0, 1], got {self.e_step_anneal}")
 
     @classmethod
     def upgrade(cls, fields: dict[str, Any], version: int) -> dict[str, Any]:
@@ -371,16 +384,24 @@ class VariationalFlowPolicy(Policy):
         v = self.decoder(a_t, t * TIME_SCALE, s)  # all experts: [K, B, H, A]
         err = self._flow_error(v, a0, a1)  # [K, B]
         if cfg.e_step == "random_t":
-            best = err.detach().argmin(0)
+            e_err = err.detach()
         else:  # on the inference path: each expert's one-step chunk from a_0 at t = 0
             with torch.no_grad():
                 e0 = torch.zeros_like(a0) if cfg.e_step == "mean_at_zero" else a0
                 out = self.decoder(e0, e0.new_zeros(len(e0)), s)
-                best = self._flow_error(out, e0, a1).argmin(0)
-        weight = F.one_hot(best, k).to(err.dtype) * (1 - cfg.wta_epsilon) + cfg.wta_epsilon / k
+                e_err = self._flow_error(out, e0, a1)
+        best = e_err.argmin(0)
+        temperature = 0.0
+        if cfg.e_step_temperature > 0 and self.train_progress < cfg.e_step_anneal:
+            temperature = cfg.e_step_temperature * 1e-3 ** (self.train_progress / cfg.e_step_anneal)
+        if temperature > 0:  # deterministic annealing: soft responsibilities that harden
+            resp = (-e_err.t() / temperature).softmax(-1)  # [B, K]
+        else:
+            resp = F.one_hot(best, k).to(err.dtype)
+        weight = resp * (1 - cfg.wta_epsilon) + cfg.wta_epsilon / k
         loss_fm = (weight.t() * err).sum(0).mean()  # M step for the experts
         logits_q = self.encoder(torch.cat([a1.flatten(1), s], dim=-1))
-        loss_q = F.cross_entropy(logits_q, best)  # amortised E step: q(k | a, s)
+        loss_q = F.cross_entropy(logits_q, resp if temperature > 0 else best)  # q(k | a, s)
         kl = self.prior.kl(logits_q.detach(), s)[0].mean()  # trains p(k | s) towards q
         zero = a1.new_zeros(())
         loss_ot = self._ot_loss(s, a1) if cfg.use_ot and cfg.ot_weight > 0 else zero

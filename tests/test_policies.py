@@ -246,6 +246,7 @@ def test_same_seed_same_weights_on_cpu(name):
         dict(prediction="velocity"),
         dict(e_step="draw_at_zero"),
         dict(prediction="velocity", assignment="gate"),
+        dict(e_step_temperature=0.2),
     ],
     ids=[
         "gate",
@@ -257,6 +258,7 @@ def test_same_seed_same_weights_on_cpu(name):
         "velocity",
         "assign-from-noise-draw",
         "velocity-gate",
+        "annealed-e-step",
     ],  # fmt: skip
 )
 def test_vfp_variants_train_and_act(variant):
@@ -267,6 +269,28 @@ def test_vfp_variants_train_and_act(variant):
     assert torch.isfinite(actions).all() and policy.nfe == 1
     assert info["expert"].shape == (4,)
     assert int(info["expert"].max()) < max(1, policy.num_experts)
+
+
+def test_annealed_e_step_softens_early_and_is_hard_em_once_annealed():
+    """``e_step_temperature`` changes only the first ``e_step_anneal`` of training."""
+    batch = ToyDataset(n=64).get_batch(np.arange(64))
+    batch = {k: torch.as_tensor(v, dtype=torch.float32) for k, v in batch.items()}
+    hard = tiny("vfp", use_ot=False)
+    soft = tiny("vfp", use_ot=False, e_step_temperature=0.5, e_step_anneal=0.5)
+    soft.load_state_dict(hard.state_dict())
+
+    def loss(policy, progress):
+        policy.train_progress = progress
+        torch.manual_seed(0)
+        return policy.compute_loss(batch)[1]
+
+    assert loss(soft, 0.6) == loss(hard, 0.6)
+    early_soft, early_hard = loss(soft, 0.0), loss(hard, 0.0)
+    assert early_soft["posterior_ce"] != early_hard["posterior_ce"]
+    with pytest.raises(policies.ConfigError, match="e_step_temperature must be >= 0, got -1"):
+        tiny("vfp", e_step_temperature=-1.0)
+    with pytest.raises(policies.ConfigError, match=r"e_step_anneal must be in \(0, 1\], got 0"):
+        tiny("vfp", e_step_anneal=0.0)
 
 
 def test_nfe_per_policy():
