@@ -277,7 +277,6 @@ class BimanualEnv(MujocoTaskEnv):
         self._obj_qpos = np.array([j.qposadr[0] + np.arange(7) for j in free]).reshape(n_obj, 7)
         self._obj_linvel = np.array([j.dofadr[0] + np.arange(3) for j in free]).reshape(n_obj, 3)
         n_rel = (2 * n_obj + (n_obj == 2)) * RELATIVE_OBS_PER_PAIR if self.relative_obs else 0
-        n_obs = GRIPPER_OBS * len(GRIPPER_NAMES) + OBJECT_OBS * n_obj + n_rel
         one = [MAX_DELTA] * 3 + [1.0]
         self.action_space = spaces.Box(
             -np.array(one * 2, np.float32), np.array(one * 2, np.float32), dtype=np.float32
@@ -295,10 +294,8 @@ class BimanualEnv(MujocoTaskEnv):
             dtype=np.float32,
         )
         self._desired = np.zeros((2, 4))  # per gripper: desired x, y, z, half-opening
-        self._ws_low = np.array([WORKSPACE[0][0], WORKSPACE[1][0], WORKSPACE[2][0], 0.0])
-        self._ws_high = np.array([WORKSPACE[0][1], WORKSPACE[1][1], WORKSPACE[2][1], OPEN_WIDTH])
-        self._step_limit = np.array([MAX_DELTA] * 3 + [FINGER_STEP])
-        self._obs = np.zeros(n_obs, dtype=np.float32)
+        self._step_limits = [MAX_DELTA] * 3 + [FINGER_STEP]
+        self._ws_bounds = [*WORKSPACE, (0.0, OPEN_WIDTH)]
         self._mode = -1
 
     # -- episode ----------------------------------------------------------------------------
@@ -402,11 +399,18 @@ class BimanualEnv(MujocoTaskEnv):
     def _advance(self, action: Any) -> None:
         """Validate ``action`` (``ValueError``, state untouched), add the DART perturbation (if
         any), move the desired positions and finger openings, simulate one env step."""
-        values = np.asarray(self._validate_action(self._perturb(action))).reshape(2, 4)
-        values[:, 3] = -values[:, 3] * FINGER_STEP  # +1 closes: the opening shrinks
-        # np.minimum / np.maximum: np.clip's values, without its per-call dispatch overhead
-        step = np.minimum(np.maximum(values, -self._step_limit), self._step_limit)
-        self._desired = np.minimum(np.maximum(self._desired + step, self._ws_low), self._ws_high)
+        values = self._validate_action(self._perturb(action))
+        # In Python floats (numpy's float64 results, without its per-call overhead on 8 values):
+        # per gripper x, y, z, then the finger command, +1 closing (the opening shrinks).
+        desired = []
+        for i, (value, old) in enumerate(zip(values, self._desired.ravel().tolist(), strict=True)):
+            j = i % 4
+            if j == 3:
+                value = -value * FINGER_STEP
+            limit = self._step_limits[j]
+            step = min(max(value, -limit), limit)
+            desired.append(min(max(old + step, self._ws_bounds[j][0]), self._ws_bounds[j][1]))
+        self._desired = np.array(desired).reshape(2, 4)
         self._write_ctrl()
         self._simulate_checked()
 
@@ -428,20 +432,22 @@ class BimanualEnv(MujocoTaskEnv):
         return (fingers[:, 0] + fingers[:, 1]) / 2  # the mean, without np.mean's overhead
 
     def _get_obs(self) -> np.ndarray:
-        obs = self._obs
-        hands = self.hand_positions()
-        grippers = obs[: GRIPPER_OBS * 2].reshape(2, GRIPPER_OBS)  # a view: one row per gripper
-        grippers[:, 0:3] = self._desired[:, :3]
-        grippers[:, 3:6] = hands
-        grippers[:, 6] = self._desired[:, 3]
-        grippers[:, 7] = self.finger_openings()
-        poses = self.object_poses()
-        end = GRIPPER_OBS * 2 + OBJECT_OBS * len(poses)
-        obs[GRIPPER_OBS * 2 : end] = poses.ravel()
+        # Assembled from Python floats, which costs a fraction of numpy's per-call overhead and
+        # gives the same float64 arithmetic; the array rounds each value to float32 once.
+        qpos = self._qpos
+        hands = qpos[self._hand_qpos].tolist()
+        fingers = qpos[self._finger_qpos].tolist()
+        values = []
+        for desired, hand, (f0, f1) in zip(self._desired.tolist(), hands, fingers, strict=True):
+            values += (*desired[:3], *hand, desired[3], (f0 + f1) / 2)
+        poses = qpos[self._obj_qpos].tolist()
+        for pose in poses:
+            values += pose
         if self.relative_obs:
             # object - hand for every (gripper, object), gripper-major, then object 0 - object 1
-            rel = (poses[None, :, :3] - hands[:, None]).ravel()
+            pairs = [(p, h) for h in hands for p in poses]
             if len(poses) == 2:
-                rel = np.concatenate([rel, poses[0, :3] - poses[1, :3]])
-            obs[end:] = np.tanh(rel / RELATIVE_SCALE)
-        return obs.copy()
+                pairs.append((poses[0], poses[1]))
+            rel = [(p[i] - h[i]) / RELATIVE_SCALE for p, h in pairs for i in range(3)]
+            values += np.tanh(rel).tolist()
+        return np.array(values, dtype=np.float32)

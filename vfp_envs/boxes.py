@@ -38,6 +38,9 @@ RELATIVE_CLIP = 0.1
 #: ... and repeated as ``tanh(offset / RELATIVE_FINE)``: about linear within +-1 cm, where the
 #: push steers (the expert's sideways correction is 1.8 mm of action per mm of box offset).
 RELATIVE_FINE = 0.02
+# The two as numpy's float32 arithmetic sees them (Python scalars are cast to the array's type).
+_RELATIVE_CLIP32 = float(np.float32(RELATIVE_CLIP))
+_RELATIVE_FINE32 = float(np.float32(RELATIVE_FINE))
 #: Sliding, torsional and rolling friction of the table and the boxes (the rod's is lower).
 FRICTION = (0.4, 0.005, 0.0001)
 #: RGBA of the box colours the tasks use.
@@ -221,7 +224,6 @@ class BoxTaskEnv(RodTaskEnv):
         ).reshape(n, 7)
         self._act_x, self._act_y = (m.actuator(a).id for a in ROD_ACTUATORS)
         self._desired_mocap = int(m.body("desired").mocapid[0])
-        self._obs = np.zeros(4 + 4 * n, dtype=np.float32)
 
     # -- state ------------------------------------------------------------------------------
     def _given_poses(self, options: dict[str, Any] | None) -> np.ndarray | None:
@@ -269,18 +271,29 @@ class BoxTaskEnv(RodTaskEnv):
 
     def _get_obs(self, poses: np.ndarray | None = None) -> np.ndarray:
         poses = self.box_poses() if poses is None else poses
-        obs = self._obs
-        obs[:2] = self._desired
-        obs[2], obs[3] = self._qpos[self._rod_x], self._qpos[self._rod_y]
-        obs[4::4], obs[5::4] = poses[:, 0], poses[:, 1]
-        obs[6::4], obs[7::4] = np.sin(poses[:, 2]), np.cos(poses[:, 2])
+        yaw = poses[:, 2]
+        values = [*self._desired, self._qpos[self._rod_x], self._qpos[self._rod_y]]
+        for (x, y, _), sin, cos in zip(
+            poses.tolist(), np.sin(yaw).tolist(), np.cos(yaw).tolist(), strict=True
+        ):
+            values += (x, y, sin, cos)
+        obs = np.array(values, dtype=np.float32)
         if not self.relative_features:
-            return obs.copy()
-        rod = obs[2:4]
-        offset = (obs[4:].reshape(-1, 4)[:, :2] - rod).reshape(-1)
-        rel = np.clip(offset, -RELATIVE_CLIP, RELATIVE_CLIP)
-        fine = np.tanh(offset / RELATIVE_FINE)
-        return np.concatenate([obs, obs[:2] - rod, rel, fine]).astype(np.float32)
+            return obs
+        # The rod-relative features in float32, as numpy's float32 arithmetic gives them, from
+        # Python floats (a fraction of numpy's per-call cost): the difference of two float32
+        # values is exact in float64 and a quotient of two is correctly rounded after one
+        # rounding to float32, so each value is rounded once, in the final array.
+        f = obs.tolist()
+        rx, ry = f[2], f[3]
+        offset = []
+        for i in range(4, len(f), 4):
+            offset += (f[i] - rx, f[i + 1] - ry)
+        offset32 = np.array(offset, dtype=np.float32).tolist()
+        clip = _RELATIVE_CLIP32
+        fine = np.tanh(np.array([v / _RELATIVE_FINE32 for v in offset32], dtype=np.float32))
+        values = [*f, f[0] - rx, f[1] - ry, *(min(max(v, -clip), clip) for v in offset32)]
+        return np.array(values + fine.tolist(), dtype=np.float32)
 
     def render(self) -> np.ndarray | None:
         """Top-down ``rgb_array`` frame: boxes, targets, rod (black), desired position (orange)."""

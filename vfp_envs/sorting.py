@@ -45,14 +45,6 @@ def sequence_names(num_boxes: int) -> tuple[str, ...]:
     return tuple("".join("RB"[c] for c in seq) for seq in colour_sequences(num_boxes))
 
 
-def in_zone(xy: np.ndarray, colour: Any) -> np.ndarray:
-    """Whether points ``xy [..., 2]`` lie inside the zone of ``colour`` (0 red, 1 blue; an int
-    or one per point), strict bounds."""
-    bounds = np.asarray(ZONES, dtype=np.float64)[np.asarray(colour)]  # [..., 2 axes, 2]
-    xy = np.asarray(xy)
-    return np.all((xy > bounds[..., 0]) & (xy < bounds[..., 1]), axis=-1)
-
-
 class SortingEnv(BoxTaskEnv):
     """Push each red box into the red zone and each blue box into the blue zone.
 
@@ -162,6 +154,7 @@ class SortingEnv(BoxTaskEnv):
             noise_hold,
         )
         self.colours = np.array([0] * half + [1] * half)
+        self._zones = [ZONES[c] for c in self.colours]  # each box's zone
         self.sequences = colour_sequences(num_boxes)
         self.num_modes = len(self.sequences)
         self.mode_names = sequence_names(num_boxes)
@@ -185,16 +178,20 @@ class SortingEnv(BoxTaskEnv):
         self._reset_to(np.asarray(poses) if given is None else given)
         self._placed_boxes, self._steps = [], 0
         poses = self.box_poses()
-        return self._get_obs(poses), self._info(poses, False)[0]
+        return self._get_obs(poses), self._info(poses, [False] * self.num_boxes)[0]
 
     def step(self, action: Any) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
         poses = self._advance(action)
         self._steps += 1
         before = len(self._placed_boxes)
-        inside = in_zone(poses[:, :2], self.colours)
-        for i in np.flatnonzero(inside):
-            if i not in self._placed_boxes:
-                self._placed_boxes.append(int(i))
+        # each box inside its colour's zone, strict bounds (Python floats: a few boxes)
+        inside = [
+            x0 < x < x1 and y0 < y < y1
+            for (x, y, _), ((x0, x1), (y0, y1)) in zip(poses.tolist(), self._zones, strict=True)
+        ]
+        for i, box_inside in enumerate(inside):
+            if box_inside and i not in self._placed_boxes:
+                self._placed_boxes.append(i)
         info, success = self._info(poses, inside)
         truncated = not success and self._steps >= self.max_episode_steps
         return (
@@ -205,10 +202,10 @@ class SortingEnv(BoxTaskEnv):
             info,
         )
 
-    def _info(self, poses: np.ndarray, inside: Any) -> tuple[dict[str, Any], bool]:
+    def _info(self, poses: np.ndarray, inside: list[bool]) -> tuple[dict[str, Any], bool]:
         placed = tuple(int(self.colours[i]) for i in self._placed_boxes)
         mode = self.sequences.index(placed) if len(placed) == self.num_boxes else -1
-        success = bool(np.all(inside))
+        success = all(inside)
         return {"is_success": success, "mode": mode, "placed": len(placed)}, success
 
     def map_geometry(self) -> dict[str, Any]:
