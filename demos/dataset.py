@@ -164,11 +164,13 @@ class SequenceDataset:
         return self.episode_starts[ep, None] + steps
 
     def get_batch(self, indices: np.ndarray) -> dict[str, np.ndarray]:
-        """Windows ``indices`` stacked: obs [B, n_obs_steps, obs_dim], action [B, horizon, A]."""
+        """Windows ``indices`` stacked: obs [B, n_obs_steps, obs_dim], action [B, horizon, A],
+        and the index of each window's episode, ``episode`` [B]."""
         indices = np.asarray(indices, dtype=np.int64)
         return {
             "obs": self.obs[self._rows(indices, self.n_obs_steps)],
             "action": self.actions[self._rows(indices, self.horizon)],
+            "episode": self.window_episode[indices],
         }
 
     def __getitem__(self, i: int) -> dict[str, np.ndarray]:

@@ -462,8 +462,19 @@ class Policy(nn.Module, abc.ABC):
             )
         s = self.normalizer.normalize_obs(obs.to(self.device, torch.float32)).flatten(1)
         a1 = self.normalizer.normalize_action(action.to(self.device, torch.float32))
-        loss, info = self._loss(s, a1)
+        loss, info = self._batch_loss(s, a1, batch)
         return loss, {k: v.detach() for k, v in info.items()}
+
+    def _batch_loss(
+        self, s: Tensor, a1: Tensor, batch: Mapping[str, Tensor]
+    ) -> tuple[Tensor, dict[str, Tensor]]:
+        """:meth:`_loss`; a method that needs more of the batch than its windows' observations
+        and chunks (e.g. their ``"episode"`` indices) overrides this."""
+        return self._loss(s, a1)
+
+    def check_training_data(self, dataset: Any) -> None:
+        """Raise ``ValueError`` if ``dataset`` lacks something this policy's training needs
+        beyond windows of the right shapes (the trainer checks those); nothing by default."""
 
     def compute_loss(self, batch: Mapping[str, Tensor]) -> tuple[Tensor, dict[str, float]]:
         """``(loss, info)`` for a batch in env units; ``info`` holds floats for logging."""

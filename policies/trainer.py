@@ -374,6 +374,7 @@ def _check_dataset(policy: Policy, dataset: TrainDataset) -> None:
                 f"{names[key]} = {shape}; build the dataset with the policy's n_obs_steps / "
                 "horizon, or the policy with the dataset's obs_dim / action_dim"
             )
+    policy.check_training_data(dataset)
 
 
 def _same_stats(a: dict, b: dict) -> bool:

@@ -22,7 +22,9 @@ Training sends each chunk to the experts by one of two schemes (``assignment``):
   with ``w`` the relaxed winner-take-all weights (``wta_epsilon``): the experts fit their
   chunks, the posterior learns the responsibilities, the prior learns the posterior. With
   ``e_step_temperature > 0`` the responsibilities start soft, ``softmax(-err / T)``, and harden
-  as ``T`` is annealed (deterministic annealing instead of hard EM from the first step).
+  as ``T`` is annealed (deterministic annealing instead of hard EM from the first step). With
+  ``e_step_episodes > 0`` the E step assigns whole demonstrations instead of windows, balanced
+  over the experts, so that an expert serves a demonstration in all its phases.
 * ``"gate"`` (paper eq. ``L_total``; also whenever ``"best"`` does not apply): a posterior
   sample's gate routes the chunk (straight-through: the argmax expert forward, as at inference)::
 
@@ -48,6 +50,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import os
 from collections.abc import Mapping
 from typing import Any, ClassVar
 
@@ -107,6 +110,15 @@ class VFPConfig(PolicyConfig):
     a state one cluster at a time, as ``T`` passes each split's critical temperature)."""
     e_step_anneal: float = 0.5
     """``"best"`` with ``e_step_temperature > 0``: fraction of training the annealing lasts."""
+    e_step_episodes: int = 0
+    """``"best"``: 0 - the E step assigns each window on its own. ``N > 0`` - each of the
+    training set's ``N`` demonstrations keeps one expert for all its windows: the experts are
+    compared by a running mean of their E-step errors over the demonstration's windows, and an
+    exact optimal-transport assignment with equal mass per expert gives each expert about
+    ``N / K`` demonstrations (without the balance the expert that fits most demos best takes
+    them all). Needs batches with ``"episode"`` indices (``demos.SequenceDataset`` has them)."""
+    e_step_episode_rate: float = 0.05
+    """``e_step_episodes > 0``: weight of a batch's windows in a demonstration's running error."""
     num_codes: int = 16
     """Categorical prior with ``"gate"``: number of codes (``"best"`` uses one per expert)."""
     code_temperature: float = 1.0
@@ -157,6 +169,17 @@ class VFPConfig(PolicyConfig):
             raise ConfigError(f"e_step_temperature must be >= 0, got {self.e_step_temperature}")
         if not 0 < self.e_step_anneal <= 1:
             raise ConfigError(f"e_step_anneal must be in (0, 1], got {self.e_step_anneal}")
+        if self.e_step_episodes < 0:
+            raise ConfigError(f"e_step_episodes must be >= 0, got {self.e_step_episodes}")
+        if not 0 < self.e_step_episode_rate <= 1:
+            raise ConfigError(
+                f"e_step_episode_rate must be in (0, 1], got {self.e_step_episode_rate}"
+            )
+        if self.e_step_episodes and self.e_step_temperature > 0:
+            raise ConfigError(
+                "e_step_episodes > 0 assigns whole demonstrations by hard EM; it does not combine "
+                f"with e_step_temperature={self.e_step_temperature} (set one of them to 0)"
+            )
 
     @classmethod
     def upgrade(cls, fields: dict[str, Any], version: int) -> dict[str, Any]:
@@ -255,6 +278,10 @@ class VariationalFlowPolicy(Policy):
                 self.cond_dim, cfg.latent_dim, self.num_experts, cfg.prior_width, cfg.prior_steps
             )
         assert self.prior.posterior_dim == q_dim
+        self.episode_scope = self.assignment == "best" and cfg.e_step_episodes > 0
+        if self.episode_scope:  # the E step's state: running errors, [demonstration, expert]
+            self.register_buffer("episode_error", torch.zeros(cfg.e_step_episodes, cfg.num_experts))
+            self.register_buffer("episode_seen", torch.zeros(cfg.e_step_episodes))
 
     @classmethod
     def upgrade_state(cls, state: dict[str, Tensor], version: int) -> dict[str, Tensor]:
@@ -329,6 +356,70 @@ class VariationalFlowPolicy(Policy):
             return self._loss_best(s, a1)
         return self._loss_gate(s, a1)
 
+    def _batch_loss(
+        self, s: Tensor, a1: Tensor, batch: Mapping[str, Tensor]
+    ) -> tuple[Tensor, dict[str, Tensor]]:
+        if not self.episode_scope:
+            return self._loss(s, a1)
+        if "episode" not in batch:
+            raise ValueError(
+                f"e_step_episodes={self.config.e_step_episodes} needs the batch's 'episode' "
+                f"indices; the batch has {sorted(batch)}"
+            )
+        return self._loss_best(s, a1, batch["episode"].to(self.device).long())
+
+    def check_training_data(self, dataset: Any) -> None:
+        if not self.episode_scope:
+            return
+        n = self.config.e_step_episodes
+        if "episode" not in dataset.get_batch(np.array([0])):
+            raise ValueError(
+                f"e_step_episodes={n} needs windows with 'episode' indices; this dataset's "
+                "get_batch does not give them"
+            )
+        lengths = getattr(dataset, "episode_lengths", None)
+        if lengths is not None and len(lengths) != n:
+            raise ValueError(
+                f"e_step_episodes={n} but the dataset holds {len(lengths)} demonstrations; "
+                f"set e_step_episodes={len(lengths)}"
+            )
+        if int(os.environ.get("WORLD_SIZE", "1")) > 1:  # the trainer's processes (torchrun)
+            raise ValueError(
+                f"e_step_episodes={n} keeps the E step's running errors in one process; train "
+                "it with one process"
+            )
+
+    @torch.no_grad()
+    def _episode_experts(self, episode: Tensor, e_err: Tensor) -> Tensor:
+        """The expert of each window's demonstration (``e_step_episodes > 0``): the running
+        errors of the batch's demonstrations are updated with the windows' E-step errors
+        ``e_err [K, B]``, then every demonstration seen so far gets an expert by exact OT with
+        equal mass per expert on those errors."""
+        n, k = self.config.e_step_episodes, self.num_experts
+        if len(episode) and (int(episode.min()) < 0 or int(episode.max()) >= n):
+            bad = episode[(episode < 0) | (episode >= n)][0]
+            raise ValueError(
+                f"batch episode index {int(bad)} out of range; e_step_episodes={n} expects "
+                f"0..{n - 1}"
+            )
+        counts = e_err.new_zeros(n).index_add_(0, episode, torch.ones_like(e_err[0]))
+        sums = e_err.new_zeros(n, k).index_add_(0, episode, e_err.t())
+        hit = counts > 0
+        mean = sums[hit] / counts[hit, None]
+        rate = torch.where(self.episode_seen[hit] > 0, self.config.e_step_episode_rate, 1.0)
+        self.episode_error[hit] += rate[:, None] * (mean - self.episode_error[hit])
+        self.episode_seen[hit] = 1.0
+        seen = torch.nonzero(self.episode_seen > 0).squeeze(1)
+        cost = self.episode_error[seen].double().cpu()
+        plan = ot.emd(
+            torch.full((len(seen),), 1.0 / len(seen), dtype=torch.float64),
+            torch.full((k,), 1.0 / k, dtype=torch.float64),
+            cost,
+        )
+        expert = torch.full((n,), -1, dtype=torch.long)
+        expert[seen.cpu()] = plan.argmax(1)
+        return expert.to(episode.device)[episode]
+
     def _loss_gate(self, s: Tensor, a1: Tensor) -> tuple[Tensor, dict[str, Tensor]]:
         """``assignment="gate"``: the gate of a posterior sample routes each chunk."""
         cfg = self.config
@@ -374,8 +465,11 @@ class VariationalFlowPolicy(Policy):
         }
         return loss, info
 
-    def _loss_best(self, s: Tensor, a1: Tensor) -> tuple[Tensor, dict[str, Tensor]]:
-        """``assignment="best"``: hard EM, responsibilities from the experts' errors."""
+    def _loss_best(
+        self, s: Tensor, a1: Tensor, episode: Tensor | None = None
+    ) -> tuple[Tensor, dict[str, Tensor]]:
+        """``assignment="best"``: hard EM, responsibilities from the experts' errors (of each
+        window, or with ``episode`` of each window's demonstration)."""
         cfg = self.config
         k = self.num_experts
         a0 = torch.randn_like(a1)
@@ -390,7 +484,7 @@ class VariationalFlowPolicy(Policy):
                 e0 = torch.zeros_like(a0) if cfg.e_step == "mean_at_zero" else a0
                 out = self.decoder(e0, e0.new_zeros(len(e0)), s)
                 e_err = self._flow_error(out, e0, a1)
-        best = e_err.argmin(0)
+        best = e_err.argmin(0) if episode is None else self._episode_experts(episode, e_err)
         temperature = 0.0
         if cfg.e_step_temperature > 0 and self.train_progress < cfg.e_step_anneal:
             temperature = cfg.e_step_temperature * 1e-3 ** (self.train_progress / cfg.e_step_anneal)

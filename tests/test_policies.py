@@ -293,6 +293,61 @@ def test_annealed_e_step_softens_early_and_is_hard_em_once_annealed():
         tiny("vfp", e_step_anneal=0.0)
 
 
+class EpisodeToy(ToyDataset):
+    """The bimodal toy in demonstrations: every window of one episode has its episode's sign."""
+
+    def __init__(self, episodes: int = 16, per_episode: int = 64) -> None:
+        super().__init__(n=episodes * per_episode)
+        self.episode = np.repeat(np.arange(episodes), per_episode)
+        self.episode_lengths = np.full(episodes, per_episode)
+        self.sign = np.where(self.episode % 2 == 0, 1.0, -1.0).astype(np.float32)
+        self.action = (self.sign[:, None, None] * 0.8 * np.ones_like(self.action)).astype(
+            np.float32
+        )
+
+    def get_batch(self, indices):
+        return {**super().get_batch(indices), "episode": self.episode[indices]}
+
+
+def test_episode_e_step_gives_each_demonstration_one_expert_balanced_by_mode():
+    """``e_step_episodes``: all windows of a demonstration go to one expert, each expert gets
+    half of the 16 demonstrations, and the split follows the demonstrations' modes."""
+    ds = EpisodeToy()
+    policy = policies.train(tiny("vfp", num_experts=2, e_step_episodes=16), ds, quick(150, seed=0))
+    batch = {k: torch.as_tensor(v) for k, v in ds.get_batch(np.arange(len(ds))).items()}
+    s = policy.normalized_obs(batch["obs"])
+    a1 = policy.normalizer.normalize_action(batch["action"])
+    out = policy.decoder(torch.zeros_like(a1), torch.zeros(len(a1)), s)
+    experts = policy._episode_experts(batch["episode"], policy._flow_error(out, 0.0, a1))
+    per_episode = experts.view(16, 64)
+    assert (per_episode == per_episode[:, :1]).all()
+    first = per_episode[:, 0]
+    assert torch.bincount(first, minlength=2).tolist() == [8, 8]
+    assert len(set(first[0::2].tolist())) == 1 and len(set(first[1::2].tolist())) == 1
+    # Drawn from the prior, the one-step chunks land on the two modes, not between them.
+    chunks = policy.predict_action_chunk(torch.zeros(256, 2, 1), torch.Generator().manual_seed(0))
+    assert (chunks.abs() > 0.5).float().mean() > 0.8
+    assert 0.3 < (chunks > 0).float().mean() < 0.7
+
+
+def test_episode_e_step_needs_matching_demonstration_indices(monkeypatch):
+    with pytest.raises(ValueError, match="needs windows with 'episode' indices"):
+        policies.train(tiny("vfp", e_step_episodes=16), ToyDataset(), quick(1))
+    with pytest.raises(ValueError, match="e_step_episodes=8 but the dataset holds 16"):
+        policies.train(tiny("vfp", e_step_episodes=8), EpisodeToy(), quick(1))
+    policy = tiny("vfp", e_step_episodes=4)
+    batch = {
+        k: torch.as_tensor(v) for k, v in EpisodeToy().get_batch(np.arange(0, 1024, 64)).items()
+    }
+    with pytest.raises(ValueError, match="batch episode index 4 out of range; .* 0..3"):
+        policy.compute_loss(batch)
+    with pytest.raises(policies.ConfigError, match="does not combine with e_step_temperature"):
+        tiny("vfp", e_step_episodes=4, e_step_temperature=0.5)
+    monkeypatch.setenv("WORLD_SIZE", "2")
+    with pytest.raises(ValueError, match="train it with one process"):
+        policies.train(tiny("vfp", e_step_episodes=16), EpisodeToy(), quick(1))
+
+
 def test_nfe_per_policy():
     assert tiny("dp").nfe == 10
     assert tiny("dp", num_inference_steps=4).nfe == 4
