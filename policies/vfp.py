@@ -119,6 +119,9 @@ class VFPConfig(PolicyConfig):
     them all). Needs batches with ``"episode"`` indices (``demos.SequenceDataset`` has them)."""
     e_step_episode_rate: float = 0.05
     """``e_step_episodes > 0``: weight of a batch's windows in a demonstration's running error."""
+    prior_from_e_step: bool = False
+    """``"best"``: train the prior on the E step's experts (cross-entropy) instead of towards
+    the posterior (KL), so that it need not inherit an unsure posterior's spread."""
     num_codes: int = 16
     """Categorical prior with ``"gate"``: number of codes (``"best"`` uses one per expert)."""
     code_temperature: float = 1.0
@@ -496,7 +499,10 @@ class VariationalFlowPolicy(Policy):
         loss_fm = (weight.t() * err).sum(0).mean()  # M step for the experts
         logits_q = self.encoder(torch.cat([a1.flatten(1), s], dim=-1))
         loss_q = F.cross_entropy(logits_q, resp if temperature > 0 else best)  # q(k | a, s)
-        kl = self.prior.kl(logits_q.detach(), s)[0].mean()  # trains p(k | s) towards q
+        if cfg.prior_from_e_step:  # p(k | s) learns the E step's experts themselves
+            kl = F.cross_entropy(self.prior.net(s), resp if temperature > 0 else best)
+        else:
+            kl = self.prior.kl(logits_q.detach(), s)[0].mean()  # trains p(k | s) towards q
         zero = a1.new_zeros(())
         loss_ot = self._ot_loss(s, a1) if cfg.use_ot and cfg.ot_weight > 0 else zero
         usage = F.one_hot(best, k).to(err.dtype).mean(0)

@@ -247,6 +247,7 @@ def test_same_seed_same_weights_on_cpu(name):
         dict(e_step="draw_at_zero"),
         dict(prediction="velocity", assignment="gate"),
         dict(e_step_temperature=0.2),
+        dict(prior_from_e_step=True),
     ],
     ids=[
         "gate",
@@ -259,6 +260,7 @@ def test_same_seed_same_weights_on_cpu(name):
         "assign-from-noise-draw",
         "velocity-gate",
         "annealed-e-step",
+        "prior-from-e-step",
     ],  # fmt: skip
 )
 def test_vfp_variants_train_and_act(variant):
