@@ -80,6 +80,8 @@ class PolicyConfig:
     #: Fields that shape only how actions are drawn from the trained weights (not the weights
     #: or the training): ``load_policy(path, **fields)`` may set them, e.g. more DDIM steps.
     INFERENCE_FIELDS: ClassVar[tuple[str, ...]] = ("n_action_steps",)
+    #: ``INFERENCE_FIELDS`` of a method that integrates in ``num_inference_steps`` steps.
+    STEPPED_INFERENCE_FIELDS: ClassVar[tuple[str, ...]] = ("n_action_steps", "num_inference_steps")
 
     obs_dim: int
     """Size of one flat observation vector."""

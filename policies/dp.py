@@ -20,7 +20,7 @@ __all__ = ["DiffusionPolicy", "DPConfig"]
 class DPConfig(PolicyConfig):
     """Diffusion Policy settings (defaults are the reference implementation's)."""
 
-    INFERENCE_FIELDS: ClassVar[tuple[str, ...]] = ("n_action_steps", "num_inference_steps")
+    INFERENCE_FIELDS: ClassVar[tuple[str, ...]] = PolicyConfig.STEPPED_INFERENCE_FIELDS
 
     num_train_timesteps: int = 100
     """DDPM noise levels used in training."""

@@ -19,7 +19,7 @@ __all__ = ["FlowMatchingPolicy", "FMConfig"]
 class FMConfig(PolicyConfig):
     """Rectified-flow settings."""
 
-    INFERENCE_FIELDS: ClassVar[tuple[str, ...]] = ("n_action_steps", "num_inference_steps")
+    INFERENCE_FIELDS: ClassVar[tuple[str, ...]] = PolicyConfig.STEPPED_INFERENCE_FIELDS
 
     num_inference_steps: int = 1
     """Euler steps from ``a_0 ~ N(0, I)`` to ``a_1``; equals ``nfe``."""

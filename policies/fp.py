@@ -18,7 +18,7 @@ __all__ = ["FlowPolicy", "FPConfig"]
 class FPConfig(PolicyConfig):
     """Consistency-FM settings (defaults are FlowPolicy's)."""
 
-    INFERENCE_FIELDS: ClassVar[tuple[str, ...]] = ("n_action_steps", "num_inference_steps")
+    INFERENCE_FIELDS: ClassVar[tuple[str, ...]] = PolicyConfig.STEPPED_INFERENCE_FIELDS
 
     eps: float = 1e-2
     """Smallest training/inference time: ``t ~ U[eps, 1]``, sampling starts at ``t = eps``."""

@@ -498,9 +498,10 @@ class VariationalFlowPolicy(Policy):
         weight = resp * (1 - cfg.wta_epsilon) + cfg.wta_epsilon / k
         loss_fm = (weight.t() * err).sum(0).mean()  # M step for the experts
         logits_q = self.encoder(torch.cat([a1.flatten(1), s], dim=-1))
-        loss_q = F.cross_entropy(logits_q, resp if temperature > 0 else best)  # q(k | a, s)
+        target = resp if temperature > 0 else best  # the E step's responsibilities
+        loss_q = F.cross_entropy(logits_q, target)  # q(k | a, s)
         if cfg.prior_from_e_step:  # p(k | s) learns the E step's experts themselves
-            kl = F.cross_entropy(self.prior.net(s), resp if temperature > 0 else best)
+            kl = F.cross_entropy(self.prior.net(s), target)
         else:
             kl = self.prior.kl(logits_q.detach(), s)[0].mean()  # trains p(k | s) towards q
         zero = a1.new_zeros(())
