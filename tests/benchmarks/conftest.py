@@ -2,7 +2,10 @@
 
 A ratio prints the quotient of two medians and, in brackets, of two minima. Ratios that must be
 stable come from :func:`interleave`, which times the compared calls in alternation, round after
-round, so that a change of the machine's load hits both sides alike.
+round, so that a change of the machine's load hits both sides alike; for those the ratio is
+also taken round by round (the two times of one round) and the median of these paired ratios
+is printed with their interquartile range: a load change that lasts longer than a round
+cancels in its own round's ratio instead of shifting one side's median.
 """
 
 from __future__ import annotations
@@ -17,6 +20,7 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 
 _MEDIANS: dict[str, float] = {}
 _MINS: dict[str, float] = {}
+_ROUNDS: dict[str, list[float]] = {}
 _RATIOS: list[tuple[str, str, str, float | None]] = []
 _RATES: list[tuple[str, str, float, float | None]] = []
 
@@ -48,11 +52,21 @@ def interleave(calls: dict[str, Callable[[], object]], rounds: int, warmup: int 
                 times[name].append(time.perf_counter() - start)
     for name, values in times.items():
         record_value(name, float(np.median(values)), float(np.min(values)))
+        _ROUNDS[name] = values
 
 
 def ratio(name: str, numerator: str, denominator: str, target: float | None = None) -> None:
     """Print ``numerator / denominator`` (of recorded medians) at the end of the test run."""
     _RATIOS.append((name, numerator, denominator, target))
+
+
+def paired_ratios(numerator: str, denominator: str) -> np.ndarray | None:
+    """Round-by-round ``numerator / denominator`` of two keys timed in the same
+    :func:`interleave` rounds; None when they were not."""
+    a, b = _ROUNDS.get(numerator), _ROUNDS.get(denominator)
+    if a is None or b is None or len(a) != len(b):
+        return None
+    return np.asarray(a) / np.asarray(b)
 
 
 def rate(name: str, key: str, per_call: float, target: float | None = None) -> None:
@@ -70,7 +84,13 @@ def pytest_terminal_summary(terminalreporter):
         if num in _MEDIANS and den in _MEDIANS:
             value, low = _MEDIANS[num] / _MEDIANS[den], _MINS[num] / _MINS[den]
             goal = f" (target {target})" if target is not None else ""
-            lines.append(f"  {name}: {value:.3f} [min {low:.3f}]{goal}")
+            paired = paired_ratios(num, den)
+            if paired is not None:
+                q1, med, q3 = np.percentile(paired, [25, 50, 75])
+                pairs = f"; paired {med:.3f} (IQR {q1:.3f}-{q3:.3f})"
+            else:
+                pairs = ""
+            lines.append(f"  {name}: {value:.3f} [min {low:.3f}]{pairs}{goal}")
     if lines:
         terminalreporter.write_line("benchmark ratios (medians [minima], same run):")
         for line in lines:

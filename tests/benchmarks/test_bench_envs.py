@@ -162,7 +162,7 @@ def _state(model: mujoco.MjModel, data: mujoco.MjData, spec) -> np.ndarray:
 
 @pytest.mark.parametrize("env_id", vfp_envs.ENV_IDS)
 def test_env_overhead_ratio(env_id):
-    """The env's step against its baseline, 9 alternating rounds of ``STEPS`` steps: for a
+    """The env's step against its baseline, 21 alternating rounds of ``STEPS`` steps: for a
     MuJoCo env a raw ``mj_step`` loop replaying the env's own controls and resets, for a wrapper
     the wrapped env's step with the same commands."""
     env = gym.make(env_id).unwrapped
@@ -195,7 +195,7 @@ def test_env_overhead_ratio(env_id):
             _seeded_run(env, actions)
 
         label, target = "raw loop replaying its controls", RAW_TARGET
-    interleave({f"base:{env_id}": baseline, f"own:{env_id}": own}, rounds=9, warmup=1)
+    interleave({f"base:{env_id}": baseline, f"own:{env_id}": own}, rounds=21, warmup=1)
     # env speed as a fraction of the baseline = baseline time / env time
     ratio(f"{env_id} env steps/s as a fraction of the {label}", f"base:{env_id}",
           f"own:{env_id}", target)  # fmt: skip

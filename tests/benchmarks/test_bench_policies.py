@@ -130,10 +130,10 @@ def _training_step(name: str):
 
 @pytest.mark.parametrize("threads", list(THREADS))
 def test_training_step_ratios(threads):
-    """Every policy's training step in alternation, 20 rounds, at ``threads`` torch threads."""
+    """Every policy's training step in alternation, 40 rounds, at ``threads`` torch threads."""
     with _torch_threads(THREADS[threads]):
         steps = {f"train:{name}:{threads}": _training_step(name) for name in policies.POLICY_NAMES}
-        interleave(steps, rounds=20, warmup=3)
+        interleave(steps, rounds=40, warmup=3)
     t = f"training step, {THREADS[threads]} thread(s)"
     ratio(f"{t}: VFP / FP", f"train:vfp:{threads}", f"train:fp:{threads}", 1.5)
     ratio(f"{t}: DP / FP", f"train:dp:{threads}", f"train:fp:{threads}")
