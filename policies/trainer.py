@@ -174,8 +174,11 @@ def train(
     ema = copy.deepcopy(policy).eval().requires_grad_(False)
     params = list(policy.parameters())
     ema_params = list(ema.parameters())
+    # foreach: the multi-tensor update, which torch picks by itself only on CUDA. On the CPU it
+    # gives bitwise the per-tensor loop's weights and halves VFP's optimizer step (its stacked
+    # expert weights), docs/results/speed.md.
     optimizer = torch.optim.AdamW(
-        params, lr=config.lr, betas=config.betas, weight_decay=config.weight_decay
+        params, lr=config.lr, betas=config.betas, weight_decay=config.weight_decay, foreach=True
     )
     warmup = config.effective_warmup
     rng = np.random.default_rng(ranks.seed(config.seed))
