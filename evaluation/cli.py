@@ -517,8 +517,8 @@ def build_parser() -> argparse.ArgumentParser:
     )
     c.add_argument(
         "--protocol", default=None,
-        help="quickstart | paper | metaworld | kitchen | kitchen-long (default: the task's: "
-        "kitchen for vfp/Kitchen-v1, kitchen-long for -v2, metaworld for Meta-World)",
+        help="quickstart | paper | metaworld | kitchen | kitchen-long | sorting-4 (default: the "
+        "task's: kitchen for vfp/Kitchen-v1, kitchen-long for -v2, metaworld for Meta-World)",
     )  # fmt: skip
     c.add_argument("--train-seeds", type=int, default=None)
     c.add_argument("--first-train-seed", type=int, default=0,

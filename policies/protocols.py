@@ -70,6 +70,11 @@ PROTOCOLS = {
     # four tasks in half of the episodes (docs/results/kitchen.md).
     "kitchen-long": Protocol("kitchen-long", n_demos=200, train_steps=80000, train_seeds=2,
                              n_eval_episodes=100, policy_steps={"fp": 54000, "vfp": 46000}),
+    # vfp/Sorting-v0 with its default 4 boxes: kitchen-long's steps on 500 demos, where Diffusion
+    # Policy sorts all four boxes in 41 of 100 episodes (12,000 or 24,000 steps: about none;
+    # docs/results/sorting.md).
+    "sorting-4": Protocol("sorting-4", n_demos=500, train_steps=80000, train_seeds=2,
+                          n_eval_episodes=100, policy_steps={"fp": 54000, "vfp": 46000}),
 }  # fmt: skip
 
 
