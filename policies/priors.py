@@ -132,9 +132,13 @@ class CategoricalPrior(LatentPrior):
             return F.one_hot(z, self.num_codes).float()
         return z
 
+    def logits(self, s: Tensor) -> Tensor:
+        """The logits ``[B, num_codes]`` of ``p_psi(k | s)``."""
+        return self.net(s)
+
     def sample(self, s: Tensor, generator: torch.Generator | None = None) -> Tensor:
         """A code index ``[B]`` from ``softmax(logits / prior_temperature)``."""
-        logits = self.net(s)
+        logits = self.logits(s)
         # Gumbel-max: an exact categorical draw in three elementwise ops (cheaper than
         # multinomial at batch 1, where VFP's latency is overhead-bound).
         u = torch.rand(logits.shape, generator=generator, device=logits.device)
@@ -143,7 +147,7 @@ class CategoricalPrior(LatentPrior):
 
     def sample_relaxed(self, s: Tensor) -> Tensor:
         """A straight-through one-hot ``[B, num_codes]`` (Gumbel-softmax, ``code_temperature``)."""
-        return F.gumbel_softmax(self.net(s), tau=self.code_temperature, hard=True)
+        return F.gumbel_softmax(self.logits(s), tau=self.code_temperature, hard=True)
 
     def posterior_sample(self, q: Tensor) -> Tensor:
         return F.gumbel_softmax(q, tau=self.code_temperature, hard=True)
@@ -152,7 +156,7 @@ class CategoricalPrior(LatentPrior):
         """Exact ``KL(q_phi(k | a, s) || p_psi(k | s))``, and ``KL(mean_batch q || uniform)``
         against code collapse."""
         log_q = q.log_softmax(-1)
-        log_p = self.net(s).log_softmax(-1)
+        log_p = self.logits(s).log_softmax(-1)
         probs = log_q.exp()
         return categorical_kl(log_q, log_p, probs), kl_to_uniform(probs.mean(0))
 

@@ -175,8 +175,8 @@ def train(
     params = list(policy.parameters())
     ema_params = list(ema.parameters())
     # foreach: the multi-tensor update, which torch picks by itself only on CUDA. On the CPU it
-    # gives bitwise the per-tensor loop's weights and halves VFP's optimizer step (its stacked
-    # expert weights), docs/results/speed.md.
+    # gives bitwise the per-tensor loop's weights and halves VFP's optimizer step
+    # (docs/results/speed.md).
     optimizer = torch.optim.AdamW(
         params, lr=config.lr, betas=config.betas, weight_decay=config.weight_decay, foreach=True
     )

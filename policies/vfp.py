@@ -501,7 +501,7 @@ class VariationalFlowPolicy(Policy):
         target = resp if temperature > 0 else best  # the E step's responsibilities
         loss_q = F.cross_entropy(logits_q, target)  # q(k | a, s)
         if cfg.prior_from_e_step:  # p(k | s) learns the E step's experts themselves
-            kl = F.cross_entropy(self.prior.net(s), target)
+            kl = F.cross_entropy(self.prior.logits(s), target)
         else:
             kl = self.prior.kl(logits_q.detach(), s)[0].mean()  # trains p(k | s) towards q
         zero = a1.new_zeros(())
