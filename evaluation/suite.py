@@ -20,6 +20,7 @@ from evaluation.compare import (
     plan_compare,
 )
 from evaluation.grid import GridRun, make_executor, run_grid
+from evaluation.metrics import wilson_interval
 from vfp_envs.metaworld import ENV_ID, TASK_GROUPS
 
 #: Display names of the groups, with the paper's task counts.
@@ -130,10 +131,27 @@ def _seed_rates(result: dict[str, Any]) -> list[float]:
     return [s["success_rate"] for s in result.get("per_seed") or []] or [result["success_rate"]]
 
 
+def _episodes(result: dict[str, Any]) -> tuple[int, int]:
+    """Successful and total evaluation episodes of one task's result, over its training seeds."""
+    runs = result.get("per_seed") or [result]
+    n = [int(r["n_episodes"]) for r in runs]
+    return sum(round(r["success_rate"] * k) for r, k in zip(runs, n, strict=True)), sum(n)
+
+
+def group_interval(tasks, per_task, name: str) -> tuple[float, float]:
+    """95% Wilson interval of policy ``name``'s mean success over ``tasks``, on the episodes
+    pooled over the tasks and training seeds (with equal episodes per task the pooled rate is
+    the group mean)."""
+    counts = [_episodes(per_task[t]["policies"][name]) for t in tasks]
+    return wilson_interval(sum(k for k, _ in counts), sum(n for _, n in counts))
+
+
 def summarise(groups, per_task, policies) -> dict[str, dict[str, Any]]:
     """Per policy: per group (and over every task run) the mean success over tasks, with the
-    std over training seeds of that mean (the paper's mean ± std), and NFE."""
+    std over training seeds of that mean (the paper's mean ± std), the Wilson interval of the
+    mean on the pooled episodes (``ci``), and NFE."""
     out: dict[str, dict[str, Any]] = {}
+    every = [t for tasks in groups.values() for t in tasks]
     for name in policies:
         row: dict[str, Any] = {}
         all_rates = []
@@ -141,9 +159,17 @@ def summarise(groups, per_task, policies) -> dict[str, dict[str, Any]]:
             rates = np.array([_seed_rates(per_task[t]["policies"][name]) for t in tasks])
             all_rates.append(rates)
             seed_means = rates.mean(axis=0)  # [seeds]: the group mean of each training seed
-            row[group] = {"mean": float(seed_means.mean()), "std": float(seed_means.std())}
+            row[group] = {
+                "mean": float(seed_means.mean()),
+                "std": float(seed_means.std()),
+                "ci": list(group_interval(tasks, per_task, name)),
+            }
         pooled = np.concatenate(all_rates).mean(axis=0)
-        row["average"] = {"mean": float(pooled.mean()), "std": float(pooled.std())}
+        row["average"] = {
+            "mean": float(pooled.mean()),
+            "std": float(pooled.std()),
+            "ci": list(group_interval(every, per_task, name)),
+        }
         first = per_task[groups[next(iter(groups))][0]]["policies"][name]
         row["nfe"], row["prior_nfe"] = first.get("nfe"), first.get("prior_nfe")
         out[name] = row
@@ -151,7 +177,8 @@ def summarise(groups, per_task, policies) -> dict[str, dict[str, Any]]:
 
 
 def format_group_table(label: str, tasks, per_task, policies) -> str:
-    """Success (%) per task (rows) and policy (columns), and the group's mean."""
+    """Success (%) per task (rows) and policy (columns), and the group's mean with its 95%
+    interval (:func:`group_interval`)."""
     head = [f"{label} ({len(tasks)})", *(POLICY_LABELS.get(p, p) for p in policies)]
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for task in tasks:
@@ -159,14 +186,16 @@ def format_group_table(label: str, tasks, per_task, policies) -> str:
         lines.append(f"| {task} | " + " | ".join(cells) + " |")
     means = [
         f"{100 * np.mean([per_task[t]['policies'][p]['success_rate'] for t in tasks]):.1f}"
+        + _interval(group_interval(tasks, per_task, p))
         for p in policies
     ]
-    lines.append("| **mean** | " + " | ".join(means) + " |")
+    lines.append("| **mean** (95% CI) | " + " | ".join(means) + " |")
     return "\n".join(lines)
 
 
 def format_summary(summary, groups, policies) -> str:
-    """The paper's Table I layout: method, NFE, success (%) per group, average over tasks."""
+    """The paper's Table I layout: method, NFE, success (%) per group, average over tasks;
+    each with its 95% interval (:func:`group_interval`)."""
     head = ["policy", "NFE", *(f"{GROUP_LABELS[g]} ({len(t)})" for g, t in groups.items())]
     head.append(f"average ({sum(len(t) for t in groups.values())} tasks)")
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
@@ -185,5 +214,10 @@ def _pct(result: dict[str, Any]) -> str:
     return f"{100 * result['success_rate']:.0f}" + (f" ± {100 * std:.0f}" if std else "")
 
 
-def _mean_std(cell: dict[str, float]) -> str:
-    return f"{100 * cell['mean']:.1f}" + (f" ± {100 * cell['std']:.1f}" if cell["std"] else "")
+def _mean_std(cell: dict[str, Any]) -> str:
+    text = f"{100 * cell['mean']:.1f}" + (f" ± {100 * cell['std']:.1f}" if cell["std"] else "")
+    return text + (_interval(cell["ci"]) if "ci" in cell else "")
+
+
+def _interval(ci) -> str:
+    return f" ({100 * ci[0]:.0f}-{100 * ci[1]:.0f})"

@@ -13,6 +13,7 @@ from gymnasium.utils.env_checker import check_env
 import demos
 from demos.experts.metaworld import expert_policy_class
 from evaluation.cli import main
+from evaluation.metrics import wilson_interval
 from evaluation.suite import SUITES, format_group_table, format_summary, suite_groups, summarise
 from vfp_envs.metaworld import TASK_GROUPS, canonical_task, resolve_env, task_names
 
@@ -52,6 +53,29 @@ def test_bad_task_names_and_ids_are_explained():
     )  # fmt: skip
     assert resolve_env("vfp/Avoiding-v0", None) == ("vfp/Avoiding-v0", {})
     assert main(["demos", "generate", "Meta-World/MT1", "--env-kwargs", "env_name=hamer"]) == 2
+
+
+def test_group_means_carry_the_wilson_interval_of_their_pooled_episodes():
+    # Three tasks x two training seeds of 10 episodes: successes 3 + 5, 9 + 9 and 2 + 3.
+    seeds = [{"success_rate": r, "n_episodes": 10} for r in (0.3, 0.5, 0.9, 0.9, 0.2, 0.3)]
+    per_task = {
+        task: {"policies": {"vfp": {"success_rate": rate, "n_episodes": 10, "per_seed": runs}}}
+        for task, rate, runs in (
+            ("a", 0.4, seeds[:2]), ("b", 0.9, seeds[2:4]), ("c", 0.25, seeds[4:]),
+        )
+    }  # fmt: skip
+    groups = {"hard": ("a", "b"), "medium": ("c",)}
+    full = summarise(groups, per_task, ["vfp"])
+    summary = full["vfp"]
+    assert summary["hard"]["mean"] == pytest.approx(0.65)  # seed means 0.6 and 0.7
+    assert summary["hard"]["std"] == pytest.approx(0.05)
+    assert summary["hard"]["ci"] == pytest.approx(wilson_interval(26, 40))
+    assert summary["medium"]["ci"] == pytest.approx(wilson_interval(5, 20))
+    assert summary["average"]["ci"] == pytest.approx(wilson_interval(31, 60))
+    lo, hi = wilson_interval(26, 40)
+    table = format_group_table("Hard", groups["hard"], per_task, ["vfp"])
+    assert f"| **mean** (95% CI) | 65.0 ({100 * lo:.0f}-{100 * hi:.0f}) |" in table
+    assert f"65.0 ± 5.0 ({100 * lo:.0f}-{100 * hi:.0f})" in format_summary(full, groups, ["vfp"])
 
 
 def test_env_contract():
@@ -153,5 +177,7 @@ def test_vfp_compare_one_task_end_to_end(tmp_path, capsys):
     dp = record["policies"]["dp"]["success_rate"]
     assert summary["dp"]["hard"]["mean"] == pytest.approx(dp)
     assert summary["dp"]["average"]["mean"] == pytest.approx(dp)
-    assert "| **mean** |" in format_group_table("Hard", groups["hard"], per_task, ["dp", "vfp"])
+    assert "| **mean** (95% CI) |" in format_group_table(
+        "Hard", groups["hard"], per_task, ["dp", "vfp"]
+    )
     assert "| DP | 10 |" in format_summary(summary, groups, ["dp", "vfp"])
