@@ -126,16 +126,20 @@ def _jsonable(value: Any) -> bool:
     return True
 
 
+def _seed_runs(result: dict[str, Any]) -> list[dict[str, Any]]:
+    """One task's result per training seed (the result itself when it has one seed)."""
+    return result.get("per_seed") or [result]
+
+
 def _seed_rates(result: dict[str, Any]) -> list[float]:
     """Success rate of each training seed of one task's result."""
-    return [s["success_rate"] for s in result.get("per_seed") or []] or [result["success_rate"]]
+    return [s["success_rate"] for s in _seed_runs(result)]
 
 
 def _episodes(result: dict[str, Any]) -> tuple[int, int]:
     """Successful and total evaluation episodes of one task's result, over its training seeds."""
-    runs = result.get("per_seed") or [result]
-    n = [int(r["n_episodes"]) for r in runs]
-    return sum(round(r["success_rate"] * k) for r, k in zip(runs, n, strict=True)), sum(n)
+    runs = [(r["success_rate"], int(r["n_episodes"])) for r in _seed_runs(result)]
+    return sum(round(rate * n) for rate, n in runs), sum(n for _, n in runs)
 
 
 def group_interval(tasks, per_task, name: str) -> tuple[float, float]:
@@ -216,7 +220,7 @@ def _pct(result: dict[str, Any]) -> str:
 
 def _mean_std(cell: dict[str, Any]) -> str:
     text = f"{100 * cell['mean']:.1f}" + (f" ± {100 * cell['std']:.1f}" if cell["std"] else "")
-    return text + (_interval(cell["ci"]) if "ci" in cell else "")
+    return text + _interval(cell["ci"])
 
 
 def _interval(ci) -> str:
