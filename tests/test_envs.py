@@ -48,6 +48,24 @@ def test_same_seed_same_trajectory(env_id, kwargs):
         np.testing.assert_array_equal(x, y)
 
 
+@pytest.mark.parametrize(
+    ("env_id", "kwargs"), [case for case in ENV_CASES if not case[0].startswith("vfp/Kitchen")]
+)
+def test_step_observation_is_the_simulator_state(env_id, kwargs):
+    """The step assembles its observation from one read of the simulator state (the fast
+    path); it must equal the observation read afresh from the simulator after the step."""
+    env = gym.make(env_id, **kwargs).unwrapped
+    env.reset(seed=3)
+    env.action_space.seed(3)
+    for _ in range(80):
+        obs, _, terminated, truncated, _ = env.step(env.action_space.sample())
+        assert obs.dtype == np.float32
+        np.testing.assert_array_equal(obs, env._get_obs())
+        if terminated or truncated:
+            env.reset()
+    env.close()
+
+
 @pytest.mark.parametrize("env_id", ENV_IDS)
 def test_spaces_info_and_modes(env_id):
     env = gym.make(env_id)

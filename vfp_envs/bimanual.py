@@ -293,9 +293,28 @@ class BimanualEnv(MujocoTaskEnv):
             np.array(g_high * 2 + o_high * n_obj + [1.0] * n_rel, np.float32),
             dtype=np.float32,
         )
-        self._desired = np.zeros((2, 4))  # per gripper: desired x, y, z, half-opening
-        self._step_limits = [MAX_DELTA] * 3 + [FINGER_STEP]
-        self._ws_bounds = [*WORKSPACE, (0.0, OPEN_WIDTH)]
+        # Per gripper: desired x, y, z, half-opening (Python floats: the step reads and writes
+        # single values, which costs a fraction of numpy's per-call overhead).
+        self._desired = [[0.0] * 4 for _ in GRIPPER_NAMES]
+        # Per desired entry: the largest change per step, then the range it is kept in.
+        limits = [MAX_DELTA] * 3 + [FINGER_STEP]
+        self._action_bounds = [
+            (d, lo, hi) for d, (lo, hi) in zip(limits, [*WORKSPACE, (0.0, OPEN_WIDTH)], strict=True)
+        ]
+        # The same indices as plain lists for the step, which reads qpos once as a list: every
+        # actuator's (gripper, desired entry), and the first qpos index of every object.
+        targets = _ACTUATOR_TARGETS.tolist()
+        sources = {
+            int(a): (g, targets[j])
+            for g, ids in enumerate(self._gripper_ctrl)
+            for j, a in enumerate(ids)
+        }
+        if sorted(sources) != list(range(m.nu)):
+            raise RuntimeError(f"{self.scene_name}: every actuator must be a gripper actuator")
+        self._ctrl_sources = [sources[a] for a in range(m.nu)]
+        self._hand_index = self._hand_qpos.tolist()
+        self._finger_index = self._finger_qpos.tolist()
+        self._obj_start = self._obj_qpos[:, 0].tolist()
         self._mode = -1
 
     # -- episode ----------------------------------------------------------------------------
@@ -315,9 +334,10 @@ class BimanualEnv(MujocoTaskEnv):
 
     def step(self, action: Any) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
         self._advance(action)
-        info = self._info()
+        qpos = self._qpos.tolist()  # read once for the info and the observation
+        info = self._info(qpos)
         success = info["is_success"]
-        return self._get_obs(), 1.0 if success else 0.0, success, False, info
+        return self._get_obs(qpos), 1.0 if success else 0.0, success, False, info
 
     @staticmethod
     def add_objects(spec: mujoco.MjSpec) -> None:
@@ -340,20 +360,28 @@ class BimanualEnv(MujocoTaskEnv):
             poses[i, 3:] = math.cos(yaw / 2), 0.0, 0.0, math.sin(yaw / 2)
         return poses
 
-    def _info(self) -> dict[str, Any]:
-        """Step info: at least ``is_success`` (bool) and ``mode`` (int)."""
+    def _info(self, qpos: list[float] | None = None) -> dict[str, Any]:
+        """Step info: at least ``is_success`` (bool) and ``mode`` (int); ``qpos`` is the
+        current ``data.qpos`` as a list (read from the simulator when None)."""
         raise NotImplementedError
 
-    def _update_mode(self, poses: np.ndarray) -> None:
+    def _pose_lists(self, qpos: list[float] | None) -> list[list[float]]:
+        """Every object's ``[x, y, z, qw, qx, qy, qz]`` from ``qpos`` (a list; read when None)."""
+        q = self._qpos.tolist() if qpos is None else qpos
+        return [q[i : i + OBJECT_OBS] for i in self._obj_start]
+
+    def _update_mode(self, poses: list[list[float]], qpos: list[float]) -> None:
         """Once an object is first lifted, set the mode ``2 * object + gripper``: the highest
-        lifted object and the gripper nearest to it in x-y (the one carrying it)."""
+        lifted object (the first of equals) and the gripper nearest to it in x-y (the one
+        carrying it). ``poses`` as :meth:`_pose_lists` gives them, ``qpos`` as a list."""
         if self._mode >= 0:
             return
-        lifted = np.flatnonzero(poses[:, 2] > self.lift_height)
-        if lifted.size:
-            obj = int(lifted[np.argmax(poses[lifted, 2])])
-            dist = np.linalg.norm(self.hand_positions()[:, :2] - poses[obj, :2], axis=1)
-            self._mode = 2 * obj + int(np.argmin(dist))
+        lifted = [i for i, pose in enumerate(poses) if pose[2] > self.lift_height]
+        if lifted:
+            obj = max(lifted, key=lambda i: poses[i][2])
+            ox, oy = poses[obj][:2]
+            dist = [math.hypot(qpos[ix] - ox, qpos[iy] - oy) for ix, iy, _ in self._hand_index]
+            self._mode = 2 * obj + dist.index(min(dist))
 
     # -- state ------------------------------------------------------------------------------
     def _reset_rig(
@@ -369,7 +397,7 @@ class BimanualEnv(MujocoTaskEnv):
         for g in range(2):
             qpos[self._hand_qpos[g]] = grippers[g]
             qpos[self._finger_qpos[g]] = widths[g]
-            self._desired[g] = (*grippers[g], widths[g])
+            self._desired[g] = [*map(float, grippers[g]), float(widths[g])]
         for index, pose in zip(self._obj_qpos, object_poses, strict=True):
             quat = np.asarray(pose[3:], dtype=np.float64)
             qpos[index[:3]] = pose[:3]
@@ -378,7 +406,8 @@ class BimanualEnv(MujocoTaskEnv):
         mujoco.mj_forward(self.model, self.data)
 
     def _write_ctrl(self) -> None:
-        self._ctrl[self._gripper_ctrl] = self._desired[:, _ACTUATOR_TARGETS]
+        desired = self._desired
+        self._ctrl[:] = [desired[g][j] for g, j in self._ctrl_sources]
 
     @staticmethod
     def _option_array(
@@ -402,15 +431,14 @@ class BimanualEnv(MujocoTaskEnv):
         values = self._validate_action(self._perturb(action))
         # In Python floats (numpy's float64 results, without its per-call overhead on 8 values):
         # per gripper x, y, z, then the finger command, +1 closing (the opening shrinks).
-        desired = []
-        for i, (value, old) in enumerate(zip(values, self._desired.ravel().tolist(), strict=True)):
-            j = i % 4
-            if j == 3:
-                value = -value * FINGER_STEP
-            limit = self._step_limits[j]
-            step = min(max(value, -limit), limit)
-            desired.append(min(max(old + step, self._ws_bounds[j][0]), self._ws_bounds[j][1]))
-        self._desired = np.array(desired).reshape(2, 4)
+        # Unrolled: a loop over the 8 entries costs more than the rest of this method.
+        (mx, x0, x1), (my, y0, y1), (mz, z0, z1), (mf, f0, f1) = self._action_bounds
+        for g, d in enumerate(self._desired):
+            dx, dy, dz, grip = values[4 * g : 4 * g + 4]
+            d[0] = min(max(d[0] + min(max(dx, -mx), mx), x0), x1)
+            d[1] = min(max(d[1] + min(max(dy, -my), my), y0), y1)
+            d[2] = min(max(d[2] + min(max(dz, -mz), mz), z0), z1)
+            d[3] = min(max(d[3] + min(max(-grip * FINGER_STEP, -mf), mf), f0), f1)
         self._write_ctrl()
         self._simulate_checked()
 
@@ -431,16 +459,18 @@ class BimanualEnv(MujocoTaskEnv):
         fingers = self._qpos[self._finger_qpos]
         return (fingers[:, 0] + fingers[:, 1]) / 2  # the mean, without np.mean's overhead
 
-    def _get_obs(self) -> np.ndarray:
+    def _get_obs(self, qpos: list[float] | None = None) -> np.ndarray:
         # Assembled from Python floats, which costs a fraction of numpy's per-call overhead and
         # gives the same float64 arithmetic; the array rounds each value to float32 once.
-        qpos = self._qpos
-        hands = qpos[self._hand_qpos].tolist()
-        fingers = qpos[self._finger_qpos].tolist()
-        values = []
-        for desired, hand, (f0, f1) in zip(self._desired.tolist(), hands, fingers, strict=True):
-            values += (*desired[:3], *hand, desired[3], (f0 + f1) / 2)
-        poses = qpos[self._obj_qpos].tolist()
+        q = self._qpos.tolist() if qpos is None else qpos
+        values, hands = [], []
+        for d, (x, y, z), (f0, f1) in zip(
+            self._desired, self._hand_index, self._finger_index, strict=True
+        ):
+            hand = (q[x], q[y], q[z])
+            hands.append(hand)
+            values += (d[0], d[1], d[2], *hand, d[3], (q[f0] + q[f1]) / 2)
+        poses = [q[i : i + OBJECT_OBS] for i in self._obj_start]
         for pose in poses:
             values += pose
         if self.relative_obs:
@@ -448,6 +478,14 @@ class BimanualEnv(MujocoTaskEnv):
             pairs = [(p, h) for h in hands for p in poses]
             if len(poses) == 2:
                 pairs.append((poses[0], poses[1]))
-            rel = [(p[i] - h[i]) / RELATIVE_SCALE for p, h in pairs for i in range(3)]
-            values += np.tanh(rel).tolist()
+            # math.tanh, not numpy's SIMD tanh: the two differ in the last bit of a float64
+            # now and then, never in the float32 the observation keeps (checked on 2 million
+            # draws), and math's costs no array round trip.
+            tanh, scale = math.tanh, RELATIVE_SCALE
+            for p, h in pairs:
+                values += (
+                    tanh((p[0] - h[0]) / scale),
+                    tanh((p[1] - h[1]) / scale),
+                    tanh((p[2] - h[2]) / scale),
+                )
         return np.array(values, dtype=np.float32)

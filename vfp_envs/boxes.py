@@ -12,6 +12,7 @@ has contact priority).
 from __future__ import annotations
 
 import math
+import struct
 from typing import Any
 
 import mujoco
@@ -222,6 +223,10 @@ class BoxTaskEnv(RodTaskEnv):
         self._box_qpos = np.array(
             [m.joint(b).qposadr[0] + np.arange(7) for b in self.box_names], dtype=np.intp
         ).reshape(n, 7)
+        self._box_start = self._box_qpos[:, 0].tolist()  # each free joint's 7 qpos in a row
+        # float32 rounding of the observation's absolute part and of the box - rod offsets
+        # (strings, not struct.Struct objects, which do not pickle; struct caches the formats)
+        self._obs_format, self._offset_format = f"{4 + 4 * n}f", f"{2 * n}f"
         self._act_x, self._act_y = (m.actuator(a).id for a in ROD_ACTUATORS)
         self._desired_mocap = int(m.body("desired").mocapid[0])
 
@@ -257,43 +262,52 @@ class BoxTaskEnv(RodTaskEnv):
 
     def box_poses(self) -> np.ndarray:
         """Pose of every box, ``[n, (x, y, yaw)]`` (metres, radians; a copy)."""
-        return np.array(
-            [(x, y, yaw_from_quat(*quat)) for x, y, _, *quat in self._qpos[self._box_qpos].tolist()]
-        )
+        return np.array(self._pose_list())
 
-    def _advance(self, action: Any) -> np.ndarray:
+    def _pose_list(self) -> list[tuple[float, float, float]]:
+        """:meth:`box_poses` as Python floats, read from one copy of qpos (the step's form)."""
+        q = self._qpos.tolist()
+        return [
+            (q[i], q[i + 1], yaw_from_quat(q[i + 3], q[i + 4], q[i + 5], q[i + 6]))
+            for i in self._box_start
+        ]
+
+    def _advance(self, action: Any) -> list[tuple[float, float, float]]:
         """Move the desired position by ``action`` (plus the DART perturbation, if any), simulate
-        one env step; the box poses after it."""
+        one env step; the box poses after it (as :meth:`_pose_list`)."""
         ctrl = self._ctrl
         ctrl[self._act_x], ctrl[self._act_y] = self._move_desired(self._perturb(action))
         self._simulate_checked()
-        return self.box_poses()
+        return self._pose_list()
 
-    def _get_obs(self, poses: np.ndarray | None = None) -> np.ndarray:
-        poses = self.box_poses() if poses is None else poses
-        yaw = poses[:, 2]
-        values = [*self._desired, self._qpos[self._rod_x], self._qpos[self._rod_y]]
-        for (x, y, _), sin, cos in zip(
-            poses.tolist(), np.sin(yaw).tolist(), np.cos(yaw).tolist(), strict=True
-        ):
-            values += (x, y, sin, cos)
-        obs = np.array(values, dtype=np.float32)
+    def _get_obs(self, poses: list[tuple[float, float, float]] | None = None) -> np.ndarray:
+        poses = self._pose_list() if poses is None else poses
+        q = self._qpos
+        values = [*self._desired, q[self._rod_x], q[self._rod_y]]
+        # math's sin and cos: numpy's give the same float64 values (checked on 2 million
+        # angles) without an array round trip.
+        sin, cos = math.sin, math.cos
+        for x, y, yaw in poses:
+            values += (x, y, sin(yaw), cos(yaw))
         if not self.relative_features:
-            return obs
+            return np.array(values, dtype=np.float32)
         # The rod-relative features in float32, as numpy's float32 arithmetic gives them, from
-        # Python floats (a fraction of numpy's per-call cost): the difference of two float32
-        # values is exact in float64 and a quotient of two is correctly rounded after one
-        # rounding to float32, so each value is rounded once, in the final array.
-        f = obs.tolist()
+        # Python floats (a fraction of numpy's per-call cost). struct's float32 packing rounds
+        # as numpy's cast does; the difference of two float32 values is exact in float64 and a
+        # quotient of two is correctly rounded after one rounding to float32, so one rounding
+        # gives numpy's float32 result; the clip compares float32 values; tanh is numpy's.
+        pack, unpack = struct.pack, struct.unpack
+        f = list(unpack(self._obs_format, pack(self._obs_format, *values)))
         rx, ry = f[2], f[3]
         offset = []
         for i in range(4, len(f), 4):
             offset += (f[i] - rx, f[i + 1] - ry)
-        offset32 = np.array(offset, dtype=np.float32).tolist()
-        clip = _RELATIVE_CLIP32
+        offset32 = unpack(self._offset_format, pack(self._offset_format, *offset))
         fine = np.tanh(np.array([v / _RELATIVE_FINE32 for v in offset32], dtype=np.float32))
-        values = [*f, f[0] - rx, f[1] - ry, *(min(max(v, -clip), clip) for v in offset32)]
-        return np.array(values + fine.tolist(), dtype=np.float32)
+        c = _RELATIVE_CLIP32
+        f += (f[0] - rx, f[1] - ry)
+        f += [-c if v < -c else (c if v > c else v) for v in offset32]  # min / max, written out
+        return np.array(f + fine.tolist(), dtype=np.float32)
 
     def render(self) -> np.ndarray | None:
         """Top-down ``rgb_array`` frame: boxes, targets, rod (black), desired position (orange)."""

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from typing import Any
 
 import mujoco
@@ -44,7 +45,7 @@ MODE_NAMES = tuple(
 )
 
 
-def upright_cos(quat: np.ndarray) -> float:
+def upright_cos(quat: Sequence[float]) -> float:
     """z component of a body's z axis from its quaternion (w, x, y, z): cos of its tilt."""
     return 1.0 - 2.0 * (quat[1] ** 2 + quat[2] ** 2)
 
@@ -171,19 +172,20 @@ class CupsNestingEnv(BimanualEnv):
     def _random_poses(self) -> np.ndarray:
         return self._upright_poses(CUP_STARTS, (0.0, 2 * math.pi), 0.0)
 
-    def _info(self) -> dict[str, Any]:
-        poses = self.object_poses()
-        self._update_mode(poses)
+    def _info(self, qpos: list[float] | None = None) -> dict[str, Any]:
+        qpos = self._qpos.tolist() if qpos is None else qpos
+        poses = self._pose_lists(qpos)
+        self._update_mode(poses, qpos)
         return {"is_success": self._nested(poses), "mode": self._mode}
 
-    def _nested(self, poses: np.ndarray) -> bool:
-        upper, lower = (0, 1) if poses[0, 2] > poses[1, 2] else (1, 0)
-        rise = poses[upper, 2] - poses[lower, 2]
+    def _nested(self, poses: list[list[float]]) -> bool:
+        upper, lower = (0, 1) if poses[0][2] > poses[1][2] else (1, 0)
+        rise = poses[upper][2] - poses[lower][2]
         return bool(
-            math.dist(poses[upper, :2], poses[lower, :2]) < NEST_XY_TOL
+            math.dist(poses[upper][:2], poses[lower][:2]) < NEST_XY_TOL
             and NEST_HEIGHT[0] < rise < NEST_HEIGHT[1]
-            and poses[lower, 2] < ON_TABLE
-            and min(upright_cos(poses[0, 3:]), upright_cos(poses[1, 3:])) > _UPRIGHT_COS
+            and poses[lower][2] < ON_TABLE
+            and min(upright_cos(poses[0][3:]), upright_cos(poses[1][3:])) > _UPRIGHT_COS
             and self.object_speeds().max() < REST_SPEED
             and self.finger_openings().min() >= OPEN_MIN
         )

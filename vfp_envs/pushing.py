@@ -157,7 +157,7 @@ class PushingEnv(BoxTaskEnv):
         given = self._given_poses(options)
         self._reset_to(np.asarray(poses) if given is None else given)
         self._mode = -1
-        poses = self.box_poses()
+        poses = self._pose_list()
         return self._get_obs(poses), self._info(poses)[0]
 
     def step(self, action: Any) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
@@ -165,11 +165,11 @@ class PushingEnv(BoxTaskEnv):
         info, success = self._info(poses)
         return self._get_obs(poses), 1.0 if success else 0.0, success, False, info
 
-    def _info(self, poses: np.ndarray) -> tuple[dict[str, Any], bool]:
+    def _info(self, poses: list[tuple[float, float, float]]) -> tuple[dict[str, Any], bool]:
         # Plain floats for 2 boxes x 2 targets: a fraction of numpy's per-call overhead, the
         # same IEEE results. on[b][t]: box b within TARGET_RADIUS of target t.
         on, nearest = [[False, False], [False, False]], None
-        for b, (x, y, _) in enumerate(poses.tolist()):
+        for b, (x, y, _) in enumerate(poses):
             for t, (tx, ty) in enumerate(TARGETS):
                 dx, dy = x - tx, y - ty
                 dist = math.sqrt(dx * dx + dy * dy)

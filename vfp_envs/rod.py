@@ -44,13 +44,20 @@ class RodTaskEnv(MujocoTaskEnv):
         move the desired position, clamp it to the workspace (and leash) and return it."""
         a0, a1 = self._validate_action(action)
         x_min, x_max, y_min, y_max = self.workspace
+        m = MAX_DELTA
+        # Each clip is min(max(v, low), high) written out, which gives the same value (signed
+        # zeros included) without two builtin calls: this runs at every step.
+        a0 = -m if a0 < -m else (m if a0 > m else a0)
+        a1 = -m if a1 < -m else (m if a1 > m else a1)
         dx, dy = self._desired
-        dx = min(max(dx + min(max(a0, -MAX_DELTA), MAX_DELTA), x_min), x_max)
-        dy = min(max(dy + min(max(a1, -MAX_DELTA), MAX_DELTA), y_min), y_max)
+        dx, dy = dx + a0, dy + a1
+        dx = x_min if dx < x_min else (x_max if dx > x_max else dx)
+        dy = y_min if dy < y_min else (y_max if dy > y_max else dy)
         if self.leash is not None:
-            rx, ry = self._qpos[self._rod_x], self._qpos[self._rod_y]
-            dx = min(max(dx, rx - self.leash), rx + self.leash)
-            dy = min(max(dy, ry - self.leash), ry + self.leash)
+            q, leash = self._qpos, self.leash
+            rx, ry = q[self._rod_x], q[self._rod_y]
+            dx = min(max(dx, rx - leash), rx + leash)
+            dy = min(max(dy, ry - leash), ry + leash)
         self._desired = (dx, dy)
         return self._desired
 

@@ -177,7 +177,7 @@ class SortingEnv(BoxTaskEnv):
         given = self._given_poses(options)
         self._reset_to(np.asarray(poses) if given is None else given)
         self._placed_boxes, self._steps = [], 0
-        poses = self.box_poses()
+        poses = self._pose_list()
         return self._get_obs(poses), self._info(poses, [False] * self.num_boxes)[0]
 
     def step(self, action: Any) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
@@ -187,7 +187,7 @@ class SortingEnv(BoxTaskEnv):
         # each box inside its colour's zone, strict bounds (Python floats: a few boxes)
         inside = [
             x0 < x < x1 and y0 < y < y1
-            for (x, y, _), ((x0, x1), (y0, y1)) in zip(poses.tolist(), self._zones, strict=True)
+            for (x, y, _), ((x0, x1), (y0, y1)) in zip(poses, self._zones, strict=True)
         ]
         for i, box_inside in enumerate(inside):
             if box_inside and i not in self._placed_boxes:
@@ -202,7 +202,9 @@ class SortingEnv(BoxTaskEnv):
             info,
         )
 
-    def _info(self, poses: np.ndarray, inside: list[bool]) -> tuple[dict[str, Any], bool]:
+    def _info(
+        self, poses: list[tuple[float, float, float]], inside: list[bool]
+    ) -> tuple[dict[str, Any], bool]:
         placed = tuple(int(self.colours[i]) for i in self._placed_boxes)
         mode = self.sequences.index(placed) if len(placed) == self.num_boxes else -1
         success = all(inside)

@@ -152,13 +152,14 @@ class TubesPlacementEnv(BimanualEnv):
     def _random_poses(self) -> np.ndarray:
         return self._upright_poses(TUBE_STARTS, (-TUBE_YAW, TUBE_YAW), TUBE_RADIUS)
 
-    def _info(self) -> dict[str, Any]:
-        poses = self.object_poses()
-        self._update_mode(poses)
+    def _info(self, qpos: list[float] | None = None) -> dict[str, Any]:
+        qpos = self._qpos.tolist() if qpos is None else qpos
+        poses = self._pose_lists(qpos)
+        self._update_mode(poses, qpos)
         # Plain floats: for two tubes, Python arithmetic costs a fraction of numpy's per-call
         # overhead, and gives the same IEEE results.
         in_bucket = 0
-        for px, py, pz, w, x, y, z in poses.tolist():
+        for px, py, pz, w, x, y, z in poses:
             dx, dy = px - BUCKET_XY[0], py - BUCKET_XY[1]
             axis_z = 2.0 * (y * z + w * x)  # world z of the body y axis (the tube's axis)
             in_bucket += (
