@@ -62,7 +62,7 @@ RELATIVE_SCALE = 0.02
 #: Actuators of a gripper (named ``<gripper>_<actuator>``), in control order, and the entry of
 #: its desired ``[x, y, z, half-opening]`` each tracks (both fingers track the half-opening).
 GRIPPER_ACTUATORS = ("x", "y", "z", "finger_a", "finger_b")
-_ACTUATOR_TARGETS = np.array([0, 1, 2, 3, 3])
+_ACTUATOR_TARGETS = (0, 1, 2, 3, 3)
 #: Palm colours (RGBA) of the two grippers.
 GRIPPER_COLOURS = ((0.3, 0.45, 0.8, 1.0), (0.85, 0.55, 0.2, 1.0))
 #: Friction (sliding, torsional, rolling) of the objects and the table.
@@ -270,9 +270,6 @@ class BimanualEnv(MujocoTaskEnv):
         self._finger_qpos = np.array(
             [[qpos_of(f"{g}_finger_{f}") for f in "ab"] for g in GRIPPER_NAMES]
         )
-        self._gripper_ctrl = np.array(
-            [[m.actuator(f"{g}_{a}").id for a in GRIPPER_ACTUATORS] for g in GRIPPER_NAMES]
-        )
         free = [m.joint(name) for name in self.object_names]
         self._obj_qpos = np.array([j.qposadr[0] + np.arange(7) for j in free]).reshape(n_obj, 7)
         self._obj_linvel = np.array([j.dofadr[0] + np.arange(3) for j in free]).reshape(n_obj, 3)
@@ -303,11 +300,10 @@ class BimanualEnv(MujocoTaskEnv):
         ]
         # The same indices as plain lists for the step, which reads qpos once as a list: every
         # actuator's (gripper, desired entry), and the first qpos index of every object.
-        targets = _ACTUATOR_TARGETS.tolist()
         sources = {
-            int(a): (g, targets[j])
-            for g, ids in enumerate(self._gripper_ctrl)
-            for j, a in enumerate(ids)
+            m.actuator(f"{gripper}_{name}").id: (g, target)
+            for g, gripper in enumerate(GRIPPER_NAMES)
+            for name, target in zip(GRIPPER_ACTUATORS, _ACTUATOR_TARGETS, strict=True)
         }
         if sorted(sources) != list(range(m.nu)):
             raise RuntimeError(f"{self.scene_name}: every actuator must be a gripper actuator")
@@ -330,7 +326,8 @@ class BimanualEnv(MujocoTaskEnv):
         self._reset_rig(grippers, poses if given is None else given, widths)
         self._mode = -1
         self._reset_noise()
-        return self._get_obs(), self._info()
+        qpos = self._qpos.tolist()
+        return self._get_obs(qpos), self._info(qpos)
 
     def step(self, action: Any) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
         self._advance(action)
@@ -360,15 +357,14 @@ class BimanualEnv(MujocoTaskEnv):
             poses[i, 3:] = math.cos(yaw / 2), 0.0, 0.0, math.sin(yaw / 2)
         return poses
 
-    def _info(self, qpos: list[float] | None = None) -> dict[str, Any]:
+    def _info(self, qpos: list[float]) -> dict[str, Any]:
         """Step info: at least ``is_success`` (bool) and ``mode`` (int); ``qpos`` is the
-        current ``data.qpos`` as a list (read from the simulator when None)."""
+        current ``data.qpos`` as a list."""
         raise NotImplementedError
 
-    def _pose_lists(self, qpos: list[float] | None) -> list[list[float]]:
-        """Every object's ``[x, y, z, qw, qx, qy, qz]`` from ``qpos`` (a list; read when None)."""
-        q = self._qpos.tolist() if qpos is None else qpos
-        return [q[i : i + OBJECT_OBS] for i in self._obj_start]
+    def _pose_lists(self, qpos: list[float]) -> list[list[float]]:
+        """Every object's ``[x, y, z, qw, qx, qy, qz]`` from ``qpos`` (``data.qpos`` as a list)."""
+        return [qpos[i : i + OBJECT_OBS] for i in self._obj_start]
 
     def _update_mode(self, poses: list[list[float]], qpos: list[float]) -> None:
         """Once an object is first lifted, set the mode ``2 * object + gripper``: the highest
@@ -470,7 +466,7 @@ class BimanualEnv(MujocoTaskEnv):
             hand = (q[x], q[y], q[z])
             hands.append(hand)
             values += (d[0], d[1], d[2], *hand, d[3], (q[f0] + q[f1]) / 2)
-        poses = [q[i : i + OBJECT_OBS] for i in self._obj_start]
+        poses = self._pose_lists(q)
         for pose in poses:
             values += pose
         if self.relative_obs:

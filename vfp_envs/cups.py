@@ -172,8 +172,7 @@ class CupsNestingEnv(BimanualEnv):
     def _random_poses(self) -> np.ndarray:
         return self._upright_poses(CUP_STARTS, (0.0, 2 * math.pi), 0.0)
 
-    def _info(self, qpos: list[float] | None = None) -> dict[str, Any]:
-        qpos = self._qpos.tolist() if qpos is None else qpos
+    def _info(self, qpos: list[float]) -> dict[str, Any]:
         poses = self._pose_lists(qpos)
         self._update_mode(poses, qpos)
         return {"is_success": self._nested(poses), "mode": self._mode}

@@ -152,8 +152,7 @@ class TubesPlacementEnv(BimanualEnv):
     def _random_poses(self) -> np.ndarray:
         return self._upright_poses(TUBE_STARTS, (-TUBE_YAW, TUBE_YAW), TUBE_RADIUS)
 
-    def _info(self, qpos: list[float] | None = None) -> dict[str, Any]:
-        qpos = self._qpos.tolist() if qpos is None else qpos
+    def _info(self, qpos: list[float]) -> dict[str, Any]:
         poses = self._pose_lists(qpos)
         self._update_mode(poses, qpos)
         # Plain floats: for two tubes, Python arithmetic costs a fraction of numpy's per-call
