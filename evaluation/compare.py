@@ -210,6 +210,9 @@ def compare_cells(
     """The grid of a comparison: one cell per policy and training seed (train, then evaluate
     on the shared seeds), or one per given checkpoint; seed by seed, so that the first cells
     done compare every policy."""
+    import vfp_envs
+
+    task = vfp_envs.task_spec(env_id)
     cells = []
     for name in cfg.policies:
         evaluation = {
@@ -236,6 +239,8 @@ def compare_cells(
                 "batch_size": proto.batch_size, "lr": proto.lr, "device": cfg.device,
                 "overrides": cfg.overrides.get(name),
             }  # fmt: skip
+            if task.policy_config.get(name):  # in the spec, so that a change of it retrains
+                train["overrides"] = {**task.policy_config[name], **(train["overrides"] or {})}
             ckpt = str(out / "checkpoints" / key)
             cells.append(
                 Cell(key, str(out / "cells" / key), name, k, ckpt, env_id, evaluation, train)
@@ -326,7 +331,7 @@ def plan_compare(config: CompareConfig | None = None) -> ComparePlan:
     task = vfp_envs.task_spec(env_id)
     proto = zoo.get_protocol(cfg.protocol or task.protocol)
     for name in cfg.policies:
-        overrides = {**task.policy_overrides(), **cfg.overrides.get(name, {})}
+        overrides = {**task.policy_overrides(name), **cfg.overrides.get(name, {})}
         zoo.make_policy(name, obs_dim=1, action_dim=1, preset=cfg.preset, **overrides)
     proto = replace(
         proto,

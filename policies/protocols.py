@@ -162,7 +162,7 @@ def train_policy(
     if env_id is None:
         env_id = _registered_env_id(data.env_spec)
     task = vfp_envs.task_spec(env_id) if env_id is not None else vfp_envs.TaskSpec()
-    overrides = {**task.policy_overrides(), **(overrides or {})}
+    overrides = {**task.policy_overrides(name), **(overrides or {})}
     cfg = make_policy(name, obs_dim=1, action_dim=1, preset=preset, **overrides).config
     windows = (cfg.n_obs_steps, cfg.horizon, cfg.n_action_steps)
     if dataset is None or (dataset.n_obs_steps, dataset.horizon, dataset.n_action_steps) != windows:

@@ -155,6 +155,44 @@ def test_task_defaults_apply_to_every_policy_and_yield_to_overrides(avoiding_dat
     assert policy.config.n_action_steps == 8 and dataset.n_action_steps == 8  # not reused
 
 
+def test_a_tasks_setting_for_one_method_reaches_only_that_method(
+    avoiding_dataset, tmp_path, monkeypatch
+):
+    """``TaskSpec.policy_config`` sets fields of one policy's config (Meta-World's VFP
+    experts predict velocities); the other methods, explicit overrides and the cells of a grid
+    see it as a user relies on."""
+    import dataclasses
+
+    import vfp_envs
+    from evaluation.compare import CompareConfig, compare_cells
+    from policies import get_protocol, train_policy
+    from vfp_envs.avoiding import AvoidingEnv
+
+    assert vfp_envs.task_spec("vfp/MetaWorld-v0").policy_overrides("vfp") == {
+        "prediction": "velocity",
+        "e_step": "draw_at_zero",
+    }
+    assert vfp_envs.task_spec("vfp/MetaWorld-v0").policy_overrides("fp") == {}
+    spec = dataclasses.replace(AvoidingEnv.task_spec, policy_config={"vfp": {"e_step": "random_t"}})
+    monkeypatch.setattr(AvoidingEnv, "task_spec", spec)
+    tiny = {"mlp_width": 16, "mlp_depth": 1}
+    vfp, _ = train_policy(
+        "vfp", avoiding_dataset, tmp_path / "vfp", 1, overrides=tiny, progress=False
+    )
+    assert vfp.config.e_step == "random_t" and vfp.config.n_action_steps == 4
+    fp, _ = train_policy("fp", avoiding_dataset, tmp_path / "fp", 1, overrides=tiny, progress=False)
+    assert not hasattr(fp.config, "e_step")  # FlowPolicy has no such field: not passed to it
+    explicit, _ = train_policy(
+        "vfp", avoiding_dataset, tmp_path / "x", 1, overrides={**tiny, "e_step": "draw_at_zero"}
+    )
+    assert explicit.config.e_step == "draw_at_zero"
+    cfg = CompareConfig(env_id="vfp/Avoiding-v0", policies=["fp", "vfp"])
+    cells = compare_cells(cfg, "vfp/Avoiding-v0", {}, get_protocol("quickstart"), "d", 1, tmp_path)
+    train = {cell.policy: cell.train_kwargs for cell in cells}
+    assert train["vfp"]["overrides"] == {"e_step": "random_t"}  # a change of it retrains the cell
+    assert train["fp"]["overrides"] is None  # the other cells keep their specs
+
+
 @pytest.mark.slow
 def test_a_users_own_task_and_policy_run_like_the_built_in_ones(tmp_path, capsys):
     """A task and a policy of a package outside vfp-suite, named 'module:...' on the command

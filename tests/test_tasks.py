@@ -68,6 +68,8 @@ def test_bad_task_declarations_are_refused():
         TaskSpec(expert="demos.experts.avoiding")
     with pytest.raises(ValueError, match="n_action_steps=0"):
         TaskSpec(n_action_steps=0)
+    with pytest.raises(ValueError, match=r"policy_config\['vfp'\]='velocity'; expected a mapping"):
+        TaskSpec(policy_config={"vfp": "velocity"})
     with pytest.raises(ValueError, match="entry_point=.*'module:Class'"):
         vfp_envs.register_task("ext/Bad-v0", "tests.external.my_task.ForkEnv")
     assert "ext/Bad-v0" not in gym.registry

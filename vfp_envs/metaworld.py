@@ -147,6 +147,11 @@ class MetaWorldEnv(MultiModalTask, gym.Env):
         expert="demos.experts.metaworld:MetaWorldExpert",
         dataset_name="metaworld-{env_name}",
         protocol="metaworld",
+        # Velocity experts and the E step from each window's own noise draw: VFP's Meta-World
+        # settings, measured on the Medium, Hard and Very Hard groups
+        # (docs/results/metaworld.md); Avoiding's clean-chunk experts cost these precise,
+        # single-mode tasks.
+        policy_config={"vfp": {"prediction": "velocity", "e_step": "draw_at_zero"}},
     )
     mode_names: tuple[str, ...] = ()
 

@@ -62,6 +62,10 @@ class TaskSpec:
         vectorization_mode: how the evaluator steps its envs, ``"sync"`` (one process) or
             ``"async"`` (one subprocess per env), chosen per task by measurement: a light
             env loses more to inter-process traffic than the parallel steps gain.
+        policy_config: config fields this task sets for one method, by policy name (e.g.
+            ``{"vfp": {"prediction": "velocity"}}``): a method's setting measured to suit the
+            task (its results page says on what). Applied over ``n_action_steps``; explicit
+            overrides (``vfp train --set``) take precedence.
     """
 
     expert: str | None = None
@@ -72,11 +76,20 @@ class TaskSpec:
     rollouts_per_context: int = 1
     protocol: str = "quickstart"
     vectorization_mode: str = "sync"
+    policy_config: Mapping[str, Mapping[str, Any]] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
         # Own copies: a spec is shared by every instance of its task.
         object.__setattr__(self, "dataset_name_defaults", dict(self.dataset_name_defaults))
         object.__setattr__(self, "demo_env_kwargs", dict(self.demo_env_kwargs))
+        for name, fields in self.policy_config.items():
+            if not isinstance(fields, Mapping):
+                raise ValueError(
+                    f"policy_config[{name!r}]={fields!r}; expected a mapping of config fields"
+                )
+        object.__setattr__(
+            self, "policy_config", {k: dict(v) for k, v in self.policy_config.items()}
+        )
         if self.expert is not None and ":" not in self.expert:
             raise ValueError(f"expert={self.expert!r}; expected a 'module:Class' entry point")
         if self.n_action_steps is not None and self.n_action_steps < 1:
@@ -103,9 +116,11 @@ class TaskSpec:
         """The env arguments demos are recorded with: ``demo_env_kwargs`` under ``env_kwargs``."""
         return {**self.demo_env_kwargs, **(env_kwargs or {})}
 
-    def policy_overrides(self) -> dict[str, Any]:
-        """Policy config fields this task sets for every method."""
-        return {} if self.n_action_steps is None else {"n_action_steps": self.n_action_steps}
+    def policy_overrides(self, policy: str | None = None) -> dict[str, Any]:
+        """Policy config fields this task sets: ``n_action_steps`` for every method, and with
+        ``policy`` (a policy name) that method's ``policy_config`` over it."""
+        fields = {} if self.n_action_steps is None else {"n_action_steps": self.n_action_steps}
+        return {**fields, **self.policy_config.get(policy, {})}
 
 
 class MultiModalTask:
