@@ -110,6 +110,24 @@ def _overrides(pairs: list[str] | None) -> dict:
     return _env_kwargs(pairs)
 
 
+def _policy_overrides(pairs: list[str] | None, policy_names: list[str]) -> dict:
+    """``POLICY.FIELD=VALUE`` pairs -> ``{policy: {field: value}}`` (values as in ``--set``)."""
+    out: dict[str, dict] = {}
+    for pair in pairs or []:
+        key, eq, value = pair.partition("=")
+        if not eq or "." not in key:
+            raise ValueError(
+                f"--set expects POLICY.FIELD=VALUE (e.g. vfp.mlp_width=192), got {pair!r}"
+            )
+        name, field = key.split(".", 1)
+        if name not in policy_names:
+            raise ValueError(
+                f"--set {pair!r} names policy {name!r}, not one of --policies {policy_names}"
+            )
+        out.setdefault(name, {}).update(_overrides([f"{field}={value}"]))
+    return out
+
+
 def _train_dataset(args: argparse.Namespace) -> str:
     """``--dataset``, or the default dataset of ``--env`` (+ ``--env-kwargs``)."""
     import demos
@@ -274,6 +292,7 @@ def cmd_compare(args: argparse.Namespace) -> int:
         env_kwargs=_env_kwargs(args.env_kwargs),
         rollouts_per_context=args.rollouts_per_context,
         success_steps=args.success_steps,
+        overrides=_policy_overrides(args.set, policy_names),
         **_executor_args(args),
     )
     print(compare(config).format())
@@ -290,7 +309,7 @@ def _compare_suite(args: argparse.Namespace, policy_names: list[str]) -> int:
     for flag, value in (
         ("--env", args.env), ("--env-kwargs", args.env_kwargs), ("--dataset", args.dataset),
         ("--checkpoints", args.checkpoints), ("--video", args.video or None),
-        ("--success-steps", args.success_steps),
+        ("--success-steps", args.success_steps), ("--set", args.set),
     ):  # fmt: skip
         if value is not None:
             raise ValueError(f"{flag} cannot be given with --suite: each task sets its own")
@@ -534,6 +553,10 @@ def build_parser() -> argparse.ArgumentParser:
     _add_env_kwargs(c)
     c.add_argument("--rollouts-per-context", type=int, default=None, help=CONTEXT_HELP)
     c.add_argument("--success-steps", type=int, default=None, help=SUCCESS_STEPS_HELP)
+    c.add_argument(
+        "--set", nargs="*", metavar="POLICY.FIELD=VALUE",
+        help="one policy's config overrides, e.g. vfp.mlp_width=192 (over the task's settings)",
+    )  # fmt: skip
     _add_executor(c)
     c.set_defaults(func=cmd_compare)
 

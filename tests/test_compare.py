@@ -83,6 +83,29 @@ def test_compare_bad_input():
     assert main(["compare", "--env", "vfp/Nope-v0", "--checkpoints", "dp=/nonexistent"]) == 2
 
 
+def test_compare_sets_one_policys_config(avoiding_dataset, tmp_path, capsys):
+    """``vfp compare --set vfp.FIELD=VALUE`` reaches VFP's cells only; a malformed pair, a
+    policy not compared or an unknown field fail before any training."""
+    import policies
+
+    base = ["compare", "--dataset", avoiding_dataset, "--train-steps", "2", "--episodes", "1"]
+    out = tmp_path / "set"
+    argv = [*base, "--policies", "fp,vfp", "--out", str(out), "--set", "vfp.mlp_width=16"]
+    assert main(argv) == 0
+    assert policies.load_policy(out / "checkpoints" / "vfp").config.mlp_width == 16
+    assert policies.load_policy(out / "checkpoints" / "fp").config.mlp_width != 16
+    capsys.readouterr()
+    for bad, message in (
+        ("mlp_width=16", "expects POLICY.FIELD=VALUE"),
+        ("dp.mlp_width=16", "names policy 'dp', not one of --policies"),
+        ("vfp.no_such_field=1", "no_such_field"),
+    ):
+        argv = [*base, "--policies", "fp,vfp", "--out", str(tmp_path / "bad"), "--set", bad]
+        assert main(argv) == 2
+        assert message in capsys.readouterr().err
+    assert not (tmp_path / "bad" / "checkpoints").exists()  # nothing trained
+
+
 def test_protocol_dataset_has_the_protocols_size(tmp_path, monkeypatch):
     """A protocol never trains on a default dataset of another size (e.g. paper after
     quickstart): it gets its own, and reuses it when asked again."""
