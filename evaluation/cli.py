@@ -19,18 +19,21 @@ from evaluation.quickstart import QUICKSTART_WORKERS
 
 def _env_kwargs(pairs: list[str] | None) -> dict:
     """``key=value`` pairs -> kwargs; values parsed as JSON when they parse, else strings."""
-    import json
-
     out = {}
     for pair in pairs or []:
         if "=" not in pair:
             raise SystemExit(f"--env-kwargs expects key=value pairs, got {pair!r}")
         key, value = pair.split("=", 1)
-        try:
-            out[key] = json.loads(value)
-        except json.JSONDecodeError:
-            out[key] = value
+        out[key] = _value(value)
     return out
+
+
+def _value(text: str):
+    """A command-line value: its JSON reading when it parses, else the string itself."""
+    try:
+        return json.loads(text)
+    except json.JSONDecodeError:
+        return text
 
 
 def cmd_demos_generate(args: argparse.Namespace) -> int:
@@ -124,7 +127,7 @@ def _policy_overrides(pairs: list[str] | None, policy_names: list[str]) -> dict:
             raise ValueError(
                 f"--set {pair!r} names policy {name!r}, not one of --policies {policy_names}"
             )
-        out.setdefault(name, {}).update(_overrides([f"{field}={value}"]))
+        out.setdefault(name, {})[field] = _value(value)
     return out
 
 
