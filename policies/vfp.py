@@ -24,7 +24,10 @@ Training sends each chunk to the experts by one of two schemes (``assignment``):
   ``e_step_temperature > 0`` the responsibilities start soft, ``softmax(-err / T)``, and harden
   as ``T`` is annealed (deterministic annealing instead of hard EM from the first step). With
   ``e_step_episodes > 0`` the E step assigns whole demonstrations instead of windows, balanced
-  over the experts, so that an expert serves a demonstration in all its phases.
+  over the experts, so that an expert serves a demonstration in all its phases. With
+  ``expert_splits > 0`` training makes split-and-merge moves: the expert with the largest
+  residual error is copied onto the most redundant one, so that two modes one expert averaged
+  can part.
 * ``"gate"`` (paper eq. ``L_total``; also whenever ``"best"`` does not apply): a posterior
   sample's gate routes the chunk (straight-through: the argmax expert forward, as at inference)::
 
@@ -73,6 +76,10 @@ E_STEPS = ("mean_at_zero", "draw_at_zero", "random_t")
 PREDICTIONS = ("velocity", "sample")
 
 _RETRAIN = "retrain it: vfp train --policy vfp --dataset <id> --out <dir>"
+#: ``expert_splits``: rate of the running per-expert statistics, and the relative size of the
+#: perturbation a copied expert gets (of each weight tensor's spread).
+SPLIT_STATS_RATE = 0.01
+SPLIT_NOISE = 0.01
 
 
 @dataclasses.dataclass
@@ -122,6 +129,15 @@ class VFPConfig(PolicyConfig):
     prior_from_e_step: bool = False
     """``"best"``: train the prior on the E step's experts (cross-entropy) instead of towards
     the posterior (KL), so that it need not inherit an unsure posterior's spread."""
+    expert_splits: int = 0
+    """``"best"``: split-and-merge moves during training (0: none). A move copies the expert
+    with the largest residual E-step error (summed over its windows) onto the expert whose
+    windows lose the least by going to their second-best expert, with a small perturbation;
+    the hard E step then divides the copied expert's windows between the two copies along
+    their largest disagreement - two modes that one expert averaged (split-and-merge EM,
+    Ueda et al. 2000). Needs one training process."""
+    expert_split_every: float = 0.1
+    """``expert_splits > 0``: fraction of training between moves (the first at this fraction)."""
     num_codes: int = 16
     """Categorical prior with ``"gate"``: number of codes (``"best"`` uses one per expert)."""
     code_temperature: float = 1.0
@@ -177,6 +193,19 @@ class VFPConfig(PolicyConfig):
         if not 0 < self.e_step_episode_rate <= 1:
             raise ConfigError(
                 f"e_step_episode_rate must be in (0, 1], got {self.e_step_episode_rate}"
+            )
+        if self.expert_splits < 0:
+            raise ConfigError(f"expert_splits must be >= 0, got {self.expert_splits}")
+        if self.expert_splits and not 0 < self.expert_split_every * self.expert_splits < 1:
+            raise ConfigError(
+                f"expert_splits={self.expert_splits} moves every {self.expert_split_every} of "
+                "training do not all fall inside training; expected expert_split_every in "
+                f"(0, {1 / self.expert_splits:.3g})"
+            )
+        if self.expert_splits and self.e_step_episodes:
+            raise ConfigError(
+                "expert_splits > 0 moves experts under the per-window E step; it does not "
+                f"combine with e_step_episodes={self.e_step_episodes} (set one of them to 0)"
             )
         if self.e_step_episodes and self.e_step_temperature > 0:
             raise ConfigError(
@@ -281,6 +310,10 @@ class VariationalFlowPolicy(Policy):
                 self.cond_dim, cfg.latent_dim, self.num_experts, cfg.prior_width, cfg.prior_steps
             )
         assert self.prior.posterior_dim == q_dim
+        self.splitting = self.assignment == "best" and cfg.expert_splits > 0
+        if self.splitting:  # residual / redundancy per expert (running means) and moves done
+            self.register_buffer("split_stats", torch.zeros(2, self.num_experts))
+            self.register_buffer("split_moves", torch.zeros((), dtype=torch.long))
         self.episode_scope = self.assignment == "best" and cfg.e_step_episodes > 0
         if self.episode_scope:  # the E step's state: running errors, [demonstration, expert]
             self.register_buffer("episode_error", torch.zeros(cfg.e_step_episodes, cfg.num_experts))
@@ -372,6 +405,11 @@ class VariationalFlowPolicy(Policy):
         return self._loss_best(s, a1, batch["episode"].to(self.device).long())
 
     def check_training_data(self, dataset: Any) -> None:
+        if self.splitting and int(os.environ.get("WORLD_SIZE", "1")) > 1:
+            raise ValueError(
+                f"expert_splits={self.config.expert_splits} chooses its moves from one "
+                "process's E step; train it with one process"
+            )
         if not self.episode_scope:
             return
         n = self.config.e_step_episodes
@@ -475,6 +513,10 @@ class VariationalFlowPolicy(Policy):
         window, or with ``episode`` of each window's demonstration)."""
         cfg = self.config
         k = self.num_experts
+        if self.splitting and self.training:
+            due = int(self.split_moves) + 1
+            if due <= cfg.expert_splits and self.train_progress >= due * cfg.expert_split_every:
+                self._split_and_merge()
         a0 = torch.randn_like(a1)
         t = torch.rand(len(a1), device=a1.device)
         a_t = a0 + t[:, None, None] * (a1 - a0)
@@ -488,6 +530,8 @@ class VariationalFlowPolicy(Policy):
                 out = self.decoder(e0, e0.new_zeros(len(e0)), s)
                 e_err = self._flow_error(out, e0, a1)
         best = e_err.argmin(0) if episode is None else self._episode_experts(episode, e_err)
+        if self.splitting and self.training:
+            self._track_split_stats(e_err.detach(), best)
         temperature = 0.0
         if cfg.e_step_temperature > 0 and self.train_progress < cfg.e_step_anneal:
             temperature = cfg.e_step_temperature * 1e-3 ** (self.train_progress / cfg.e_step_anneal)
@@ -517,6 +561,30 @@ class VariationalFlowPolicy(Policy):
             "posterior_acc": (best == logits_q.argmax(-1)).float().mean(),
         }
         return loss, info
+
+    @torch.no_grad()
+    def _track_split_stats(self, e_err: Tensor, best: Tensor) -> None:
+        """Running means (rate ``SPLIT_STATS_RATE``) of each expert's residual E-step error and of
+        what its windows would lose at their second-best expert, both summed per batch window."""
+        two = e_err.topk(2, dim=0, largest=False).values  # [2, B]: best and second-best errors
+        batch = torch.stack([two[0], two[1] - two[0]])  # [2, B]
+        sums = e_err.new_zeros(2, self.num_experts).index_add_(1, best, batch) / len(best)
+        self.split_stats += SPLIT_STATS_RATE * (sums - self.split_stats)
+
+    @torch.no_grad()
+    def _split_and_merge(self) -> None:
+        """One move (``expert_splits``): expert ``i`` (largest residual) is copied onto expert
+        ``j`` (least redundant loss), decoder weights perturbed by ``SPLIT_NOISE`` of their
+        spread, the posterior's and the prior's logits of ``j`` set to ``i``'s."""
+        residual, loss = self.split_stats
+        i = int(residual.argmax())
+        j = int(torch.where(torch.arange(self.num_experts) == i, torch.inf, loss.cpu()).argmin())
+        self.decoder.copy_expert(i, j, SPLIT_NOISE)
+        for head in (self.encoder[-1], self.prior.net[-1]):
+            head.weight[j] = head.weight[i]
+            head.bias[j] = head.bias[i]
+        self.split_stats.zero_()
+        self.split_moves += 1
 
     def _ot_loss(self, s: Tensor, a1: Tensor) -> Tensor:
         """Entropic K-OT between prior-sampled one-step chunks and expert chunks (sub-batch)."""

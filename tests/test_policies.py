@@ -350,6 +350,51 @@ def test_episode_e_step_needs_matching_demonstration_indices(monkeypatch):
         policies.train(tiny("vfp", e_step_episodes=16), EpisodeToy(), quick(1))
 
 
+def test_expert_split_copies_the_most_loaded_expert_onto_the_most_redundant():
+    """``expert_splits``: at the scheduled point of training the expert with the largest
+    residual error is copied (slightly perturbed) onto the expert whose windows lose least
+    at their second-best expert; the posterior and prior give the copy the same logits."""
+    policy = tiny("vfp", num_experts=3, use_ot=False, expert_splits=1, expert_split_every=0.5)
+    policy.train()
+    batch = {k: torch.as_tensor(v) for k, v in ToyDataset().get_batch(np.arange(64)).items()}
+    before = {k: v.clone() for k, v in policy.state_dict().items()}
+
+    def step(progress, stats=None):
+        policy.train_progress = progress
+        if stats is not None:
+            policy.split_stats.copy_(torch.tensor(stats))
+        policy.compute_loss(batch)
+
+    step(0.4, [[0.1, 0.5, 0.2], [0.3, 0.9, 0.05]])
+    assert int(policy.split_moves) == 0 and policy.split_stats.abs().sum() > 0
+    step(0.5, [[0.1, 0.5, 0.2], [0.3, 0.9, 0.05]])  # residual: expert 1; redundant: expert 2
+    assert int(policy.split_moves) == 1
+    w = policy.decoder.inp.weight.detach()
+    assert torch.equal(w[0], before["decoder.inp.weight"][0])
+    assert torch.equal(w[1], before["decoder.inp.weight"][1])
+    assert 0 < (w[2] - w[1]).norm() < 0.05 * w[1].norm()
+    for head in (policy.encoder[-1], policy.prior.net[-1]):
+        assert torch.equal(head.weight[2], head.weight[1]) and head.bias[2] == head.bias[1]
+    step(0.9)  # one move asked for: none after it
+    assert int(policy.split_moves) == 1
+
+
+def test_expert_split_settings_are_checked():
+    with pytest.raises(policies.ConfigError, match="expert_splits must be >= 0, got -1"):
+        tiny("vfp", expert_splits=-1)
+    outside = r"expert_splits=3 moves every 0.5 .* \(0, 0.333\)"
+    with pytest.raises(policies.ConfigError, match=outside):
+        tiny("vfp", expert_splits=3, expert_split_every=0.5)
+    with pytest.raises(policies.ConfigError, match="does not combine with e_step_episodes"):
+        tiny("vfp", expert_splits=1, e_step_episodes=16)
+
+
+def test_expert_split_refuses_several_processes(monkeypatch):
+    monkeypatch.setenv("WORLD_SIZE", "2")
+    with pytest.raises(ValueError, match="expert_splits=1 .* train it with one process"):
+        policies.train(tiny("vfp", expert_splits=1), ToyDataset(), quick(1))
+
+
 def test_nfe_per_policy():
     assert tiny("dp").nfe == 10
     assert tiny("dp", num_inference_steps=4).nfe == 4

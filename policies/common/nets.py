@@ -241,6 +241,15 @@ class ExpertBackbone(nn.Module):
             out[rows] = self(x[rows], t[rows], cond[rows], expert=k)
         return out
 
+    @torch.no_grad()
+    def copy_expert(self, src: int, dst: int, noise: float = 0.0) -> None:
+        """Overwrite expert ``dst``'s weights with expert ``src``'s, each tensor plus normal
+        noise of ``noise`` times its spread (the global torch RNG)."""
+        for m in self.modules():
+            if isinstance(m, _ExpertLayer):
+                for w in m.parameters(recurse=False):
+                    w[dst] = w[src] + noise * w[src].std() * torch.randn_like(w[src])
+
     def active_parameters(self) -> int:
         """Parameters one sample touches: shared encoders plus one expert's share."""
         expert_params = {
