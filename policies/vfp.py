@@ -405,14 +405,19 @@ class VariationalFlowPolicy(Policy):
         return self._loss_best(s, a1, batch["episode"].to(self.device).long())
 
     def check_training_data(self, dataset: Any) -> None:
-        if self.splitting and int(os.environ.get("WORLD_SIZE", "1")) > 1:
+        cfg = self.config
+        # The E step's running state (moves chosen, demonstrations' errors) lives in one
+        # process; the trainer's processes (torchrun) would each keep their own.
+        one_process = [f"expert_splits={cfg.expert_splits}"] if self.splitting else []
+        one_process += [f"e_step_episodes={cfg.e_step_episodes}"] if self.episode_scope else []
+        if one_process and int(os.environ.get("WORLD_SIZE", "1")) > 1:
             raise ValueError(
-                f"expert_splits={self.config.expert_splits} chooses its moves from one "
-                "process's E step; train it with one process"
+                f"{' and '.join(one_process)}: the E step's running state lives in one "
+                "process; train it with one process"
             )
         if not self.episode_scope:
             return
-        n = self.config.e_step_episodes
+        n = cfg.e_step_episodes
         if "episode" not in dataset.get_batch(np.array([0])):
             raise ValueError(
                 f"e_step_episodes={n} needs windows with 'episode' indices; this dataset's "
@@ -423,11 +428,6 @@ class VariationalFlowPolicy(Policy):
             raise ValueError(
                 f"e_step_episodes={n} but the dataset holds {len(lengths)} demonstrations; "
                 f"set e_step_episodes={len(lengths)}"
-            )
-        if int(os.environ.get("WORLD_SIZE", "1")) > 1:  # the trainer's processes (torchrun)
-            raise ValueError(
-                f"e_step_episodes={n} keeps the E step's running errors in one process; train "
-                "it with one process"
             )
 
     @torch.no_grad()
@@ -513,10 +513,10 @@ class VariationalFlowPolicy(Policy):
         window, or with ``episode`` of each window's demonstration)."""
         cfg = self.config
         k = self.num_experts
-        if self.splitting and self.training:
-            due = int(self.split_moves) + 1
-            if due <= cfg.expert_splits and self.train_progress >= due * cfg.expert_split_every:
-                self._split_and_merge()
+        moves = int(self.split_moves) if self.splitting and self.training else cfg.expert_splits
+        splitting = moves < cfg.expert_splits
+        if splitting and self.train_progress >= (moves + 1) * cfg.expert_split_every:
+            self._split_and_merge()
         a0 = torch.randn_like(a1)
         t = torch.rand(len(a1), device=a1.device)
         a_t = a0 + t[:, None, None] * (a1 - a0)
@@ -530,7 +530,7 @@ class VariationalFlowPolicy(Policy):
                 out = self.decoder(e0, e0.new_zeros(len(e0)), s)
                 e_err = self._flow_error(out, e0, a1)
         best = e_err.argmin(0) if episode is None else self._episode_experts(episode, e_err)
-        if self.splitting and self.training:
+        if splitting:  # until the last move: its statistics choose the moves
             self._track_split_stats(e_err.detach(), best)
         temperature = 0.0
         if cfg.e_step_temperature > 0 and self.train_progress < cfg.e_step_anneal:
@@ -576,9 +576,10 @@ class VariationalFlowPolicy(Policy):
         """One move (``expert_splits``): expert ``i`` (largest residual) is copied onto expert
         ``j`` (least redundant loss), decoder weights perturbed by ``SPLIT_NOISE`` of their
         spread, the posterior's and the prior's logits of ``j`` set to ``i``'s."""
-        residual, loss = self.split_stats
+        residual, loss = self.split_stats.clone()
         i = int(residual.argmax())
-        j = int(torch.where(torch.arange(self.num_experts) == i, torch.inf, loss.cpu()).argmin())
+        loss[i] = torch.inf  # the copy goes onto another expert
+        j = int(loss.argmin())
         self.decoder.copy_expert(i, j, SPLIT_NOISE)
         for head in (self.encoder[-1], self.prior.net[-1]):
             head.weight[j] = head.weight[i]
