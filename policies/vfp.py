@@ -412,8 +412,8 @@ class VariationalFlowPolicy(Policy):
         one_process += [f"e_step_episodes={cfg.e_step_episodes}"] if self.episode_scope else []
         if one_process and int(os.environ.get("WORLD_SIZE", "1")) > 1:
             raise ValueError(
-                f"{' and '.join(one_process)}: the E step's running state lives in one "
-                "process; train it with one process"
+                f"{' and '.join(one_process)} (the E step's running state lives in one "
+                "process): train it with one process"
             )
         if not self.episode_scope:
             return
