@@ -16,6 +16,7 @@ import pytest
 import torch
 
 import policies
+from policies.trainer import TrainConfig, make_optimizer
 from tests.benchmarks.conftest import interleave, ratio, record
 
 OBS_DIM, ACTION_DIM, BATCH = 4, 2, 256
@@ -117,7 +118,7 @@ def _training_step(name: str):
         "obs": torch.rand(BATCH, cfg.n_obs_steps, OBS_DIM, generator=gen) * 2 - 1,
         "action": torch.rand(BATCH, cfg.horizon, ACTION_DIM, generator=gen) * 2 - 1,
     }
-    optimizer = torch.optim.AdamW(policy.parameters(), lr=1e-4)
+    optimizer = make_optimizer(list(policy.parameters()), TrainConfig(lr=1e-4))
 
     def step() -> None:
         loss, _ = policy(batch)
