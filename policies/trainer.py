@@ -131,8 +131,8 @@ def ema_decay(update: int, config: TrainConfig) -> float:
 def make_optimizer(params: list[torch.nn.Parameter], config: TrainConfig) -> torch.optim.AdamW:
     """The trainer's AdamW for ``params`` at ``config``'s peak learning rate, betas and decay."""
     # fused: Adam's whole update as one vectorised kernel per parameter instead of a chain of
-    # elementwise passes (torch's CPU default loops over the parameters pass by pass); on the CPU
-    # a quarter of the multi-tensor update's time. The same weights at any thread count.
+    # elementwise passes (torch's CPU default loops over the parameters pass by pass); its
+    # times and thread-count determinism are on the speed page (docs/results/speed.md).
     return torch.optim.AdamW(
         params, lr=config.lr, betas=config.betas, weight_decay=config.weight_decay, fused=True
     )
