@@ -60,7 +60,7 @@ def ablate(
     workers: int | None = None,
     address: str | None = None,
 ) -> dict[str, EvalResult]:
-    """Train every variant with the quickstart budget (or ``train_steps``), evaluate all on
+    """Train every variant with the standard budget (or ``train_steps``), evaluate all on
     the same seeds, print one table and write ``ablation.json`` and ``ablation.png``.
     ``env_kwargs`` are the env's arguments (demos and rollouts). The variants are the cells of
     a grid (:mod:`evaluation.grid`: ``executor``, ``workers``, ``address``); rerun into the
@@ -71,7 +71,7 @@ def ablate(
 
     env_id, env_kwargs = vfp_envs.resolve_env(env_id, env_kwargs)
     pool = make_executor(executor, workers, address)
-    proto = PROTOCOLS["quickstart"]
+    proto = PROTOCOLS["standard"]
     steps = train_steps or proto.steps_for("vfp")
     episodes = n_episodes or proto.n_eval_episodes
     out = Path(out)

@@ -50,19 +50,24 @@ class Protocol:
 
 
 PROTOCOLS = {
-    # The quickstart: equal CPU time per policy (a step of FP, two velocity passes, or VFP, all
-    # K experts + OT, costs more than a DP step; docs/experiment-record.md).
+    # Every task's default budget (TaskSpec.protocol, `vfp train`): 200 demos, DP 12,000 /
+    # FlowPolicy 8,000 / VFP 7,000 steps, a split of equal CPU time per policy when it was set;
+    # today's FlowPolicy and VFP steps cost more than that (docs/results/speed.md).
+    "standard": Protocol("standard", n_demos=200, train_steps=12000, train_seeds=1,
+                         n_eval_episodes=100, policy_steps={"fp": 8000, "vfp": 7000}),
+    # `vfp quickstart`: the standard budget with FlowPolicy's and VFP's steps cut to DP's CPU
+    # time at one thread (training-step ratios DP / FP 0.555, VFP / FP 1.18; docs/scaling.md).
     "quickstart": Protocol("quickstart", n_demos=200, train_steps=12000, train_seeds=1,
-                           n_eval_episodes=100, policy_steps={"fp": 8000, "vfp": 7000}),
+                           n_eval_episodes=100, policy_steps={"fp": 6700, "vfp": 5600}),
     # D3IL-like: more data, 3 training seeds, 480 evaluation rollouts.
     "paper": Protocol("paper", n_demos=480, train_steps=16000, train_seeds=3,
                       n_eval_episodes=480, policy_steps={"fp": 10000, "vfp": 9000}),
     # Meta-World (DP3 / FlowPolicy: 10 expert demos per task, 20 evaluation episodes), half the
-    # quickstart's steps per policy (the same 12 : 8 : 7 split) so a group of tasks fits a CPU.
+    # standard budget's steps per policy (the same 12 : 8 : 7 split) so a group fits a CPU.
     "metaworld": Protocol("metaworld", n_demos=10, train_steps=6000, train_seeds=1,
                           n_eval_episodes=20, policy_steps={"fp": 4000, "vfp": 3500}),
     # Kitchen (vfp/Kitchen-v1): four tasks in a row need longer training than the
-    # quickstart's; the same 12 : 8 : 7 split, DP ~25 min at one thread on a 2-core machine
+    # standard budget; the same 12 : 8 : 7 split, DP ~25 min at one thread on a 2-core machine
     # (docs/results/kitchen.md).
     "kitchen": Protocol("kitchen", n_demos=200, train_steps=40000, train_seeds=2,
                         n_eval_episodes=100, policy_steps={"fp": 27000, "vfp": 23000}),
@@ -133,7 +138,7 @@ def train_policy(
     steps: int | None = None,
     seed: int = 0,
     preset: str = "d3il",
-    protocol: str | Protocol = "quickstart",
+    protocol: str | Protocol = "standard",
     batch_size: int | None = None,
     lr: float | None = None,
     resume: bool = False,

@@ -74,7 +74,7 @@ class TaskSpec:
     demo_env_kwargs: Mapping[str, Any] = field(default_factory=dict)
     n_action_steps: int | None = None
     rollouts_per_context: int = 1
-    protocol: str = "quickstart"
+    protocol: str = "standard"
     vectorization_mode: str = "sync"
     policy_config: Mapping[str, Mapping[str, Any]] = field(default_factory=dict)
 
