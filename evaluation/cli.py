@@ -480,7 +480,9 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--env", default=None, help="instead of --dataset: the env's default dataset")
     _add_env_kwargs(t)
     t.add_argument("--preset", default="d3il", help="d3il | paper")
-    t.add_argument("--protocol", default="standard", help="budget the defaults come from")
+    t.add_argument(
+        "--protocol", default=None, help="budget the defaults come from (default: standard)"
+    )
     t.add_argument("--steps", type=int, default=None, help="default: the protocol's")
     t.add_argument("--batch-size", type=int, default=None, help="default: the protocol's")
     t.add_argument("--lr", type=float, default=None, help="peak AdamW lr; default: protocol's")

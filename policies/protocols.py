@@ -16,7 +16,14 @@ from typing import Any
 from policies.registry import make_policy
 from policies.trainer import TrainConfig, train
 
-__all__ = ["PROTOCOLS", "Protocol", "dataset_env_id", "get_protocol", "train_policy"]
+__all__ = [
+    "DEFAULT_PROTOCOL",
+    "PROTOCOLS",
+    "Protocol",
+    "dataset_env_id",
+    "get_protocol",
+    "train_policy",
+]
 
 
 @dataclass(frozen=True)
@@ -48,6 +55,9 @@ class Protocol:
         """Training steps of ``policy`` under this protocol."""
         return self.policy_steps.get(policy, self.train_steps)
 
+
+DEFAULT_PROTOCOL = "standard"
+"""The budget a task runs at unless its ``TaskSpec.protocol`` names another."""
 
 PROTOCOLS = {
     # Every task's default budget (TaskSpec.protocol, `vfp train`): 200 demos, DP 12,000 /
@@ -83,11 +93,13 @@ PROTOCOLS = {
 }  # fmt: skip
 
 
-def get_protocol(protocol: str | Protocol) -> Protocol:
-    """``protocol`` itself, or the registered protocol of that name; ``ValueError`` listing the
-    names otherwise."""
+def get_protocol(protocol: str | Protocol | None) -> Protocol:
+    """``protocol`` itself, the registered protocol of that name, or for None the default
+    (:data:`DEFAULT_PROTOCOL`); ``ValueError`` listing the names otherwise."""
     if isinstance(protocol, Protocol):
         return protocol
+    if protocol is None:
+        protocol = DEFAULT_PROTOCOL
     if protocol not in PROTOCOLS:
         raise ValueError(f"unknown protocol {protocol!r}; expected one of {sorted(PROTOCOLS)}")
     return PROTOCOLS[protocol]
@@ -138,7 +150,7 @@ def train_policy(
     steps: int | None = None,
     seed: int = 0,
     preset: str = "d3il",
-    protocol: str | Protocol = "standard",
+    protocol: str | Protocol | None = DEFAULT_PROTOCOL,
     batch_size: int | None = None,
     lr: float | None = None,
     resume: bool = False,

@@ -7,7 +7,7 @@ import pytest
 
 import demos
 import vfp_envs
-from policies.protocols import get_protocol
+from policies.protocols import DEFAULT_PROTOCOL, get_protocol
 from vfp_envs import MultiModalTask, TaskSpec
 
 
@@ -41,7 +41,8 @@ def test_task_defaults_are_read_from_the_task():
     assert vfp_envs.task_spec("vfp/MetaWorld-v0").protocol == "metaworld"
     kitchen = get_protocol(vfp_envs.task_spec("vfp/Kitchen-v1").protocol)
     assert kitchen.name == "kitchen"  # v0 keeps the standard budget
-    assert vfp_envs.task_spec("vfp/Kitchen-v0").protocol == "standard"
+    assert vfp_envs.task_spec("vfp/Kitchen-v0").protocol == DEFAULT_PROTOCOL
+    assert get_protocol(None).name == DEFAULT_PROTOCOL
     assert kitchen.n_eval_episodes == 100 and kitchen.steps_for("dp") > kitchen.steps_for("vfp")
     longer = get_protocol(vfp_envs.task_spec("vfp/Kitchen-v2").protocol)
     assert longer.name == "kitchen-long" and longer.steps_for("dp") == 2 * kitchen.steps_for("dp")

@@ -74,7 +74,7 @@ class TaskSpec:
     demo_env_kwargs: Mapping[str, Any] = field(default_factory=dict)
     n_action_steps: int | None = None
     rollouts_per_context: int = 1
-    protocol: str = "standard"
+    protocol: str = "standard"  # policies.protocols.DEFAULT_PROTOCOL (no torch import here)
     vectorization_mode: str = "sync"
     policy_config: Mapping[str, Mapping[str, Any]] = field(default_factory=dict)
 
