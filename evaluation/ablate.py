@@ -67,11 +67,11 @@ def ablate(
     same ``out``, finished variants are read back."""
     import demos
     import vfp_envs
-    from policies.protocols import DEFAULT_PROTOCOL, PROTOCOLS
+    from policies.protocols import get_protocol
 
     env_id, env_kwargs = vfp_envs.resolve_env(env_id, env_kwargs)
     pool = make_executor(executor, workers, address)
-    proto = PROTOCOLS[DEFAULT_PROTOCOL]
+    proto = get_protocol(None)  # the default budget
     steps = train_steps or proto.steps_for("vfp")
     episodes = n_episodes or proto.n_eval_episodes
     out = Path(out)
