@@ -157,10 +157,12 @@ def cmd_train(args: argparse.Namespace) -> int:
     import os
 
     from policies import train_policy
+    from policies.trainer import check_processes_fit
 
     if args.nproc is not None and args.nproc < 1:
         raise ValueError(f"--nproc {args.nproc}; expected a process count >= 1")
     if (args.nproc or 1) > 1 and "WORLD_SIZE" not in os.environ:
+        check_processes_fit(args.nproc, args.device)
         return _torchrun(args.nproc, args.argv)
     train_policy(
         args.policy,

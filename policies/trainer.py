@@ -138,6 +138,40 @@ def make_optimizer(params: list[torch.nn.Parameter], config: TrainConfig) -> tor
     )
 
 
+def resolve_device(device: str | torch.device | None) -> torch.device:
+    """``device`` as a ``torch.device``; None: "cuda" when available, else "cpu". ``ValueError``
+    for a name torch does not know and for CUDA where torch sees no (or not that) GPU."""
+    if device is None:
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    try:
+        resolved = torch.device(device)
+    except RuntimeError:
+        raise ValueError(
+            f"device {device!r} is not a torch device; expected 'cpu', 'cuda' or 'cuda:N'"
+        ) from None
+    if resolved.type == "cuda":
+        gpus = torch.cuda.device_count() if torch.cuda.is_available() else 0
+        if gpus == 0 or (resolved.index or 0) >= gpus:
+            raise ValueError(
+                f"device {device!r}, but torch sees {gpus} CUDA GPU(s) on this machine (torch "
+                f"{torch.__version__}); expected 'cpu' (--device cpu) or a GPU it has"
+            )
+    return resolved
+
+
+def check_processes_fit(nproc: int, device: str | torch.device | None) -> None:
+    """``ValueError`` unless ``nproc`` training processes on this machine fit ``device``: on
+    CUDA each needs a GPU of its own (``LOCAL_RANK``); on the CPU any count does."""
+    device = resolve_device(device)
+    gpus = torch.cuda.device_count() if device.type == "cuda" else 0
+    if device.type == "cuda" and nproc > gpus:
+        raise ValueError(
+            f"{nproc} training processes on CUDA need {nproc} GPUs, but this machine has "
+            f"{gpus}; expected at most one process per GPU (start fewer, or train on the CPU: "
+            "device='cpu', --device cpu)"
+        )
+
+
 def train(
     policy: Policy,
     dataset: TrainDataset,
@@ -158,7 +192,7 @@ def train(
     _check_dataset(policy, dataset)
     if resume and out is None:
         raise ValueError("resume=True needs out= (the directory of the run to continue)")
-    device = torch.device(config.device or ("cuda" if torch.cuda.is_available() else "cpu"))
+    device = resolve_device(config.device)
     world = int(os.environ.get("WORLD_SIZE", "1"))
     if world > 1 and config.batch_size % world:
         raise ValueError(
@@ -280,7 +314,9 @@ class Ranks:
         if world <= 1:
             return cls(device=device)
         if device.type == "cuda":
-            device = torch.device("cuda", int(os.environ.get("LOCAL_RANK", "0")))
+            local = int(os.environ.get("LOCAL_RANK", "0"))
+            check_processes_fit(local + 1, device)
+            device = torch.device("cuda", local)
             torch.cuda.set_device(device)
         if not dist.is_initialized():
             dist.init_process_group("nccl" if device.type == "cuda" else "gloo")

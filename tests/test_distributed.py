@@ -81,12 +81,19 @@ def test_two_processes_train_identical_weights_and_resume_exactly(tmp_path):
 def test_vfp_train_nproc_runs_torchrun(tmp_path, avoiding_dataset, capsys):
     out = tmp_path / "ddp"
     argv = ["train", "--policy", "fp", "--dataset", avoiding_dataset, "--steps", "4", "--out"]
-    assert main([*argv, str(out), "--nproc", "2"]) == 0
+    assert main([*argv, str(out), "--nproc", "2", "--device", "cpu"]) == 0
     state = json.loads((out / "train_state" / "state.json").read_text())
     assert state["world_size"] == 2 and state["step"] == 4
     assert policies.load_policy(out).name == "fp"
     assert main([*argv, str(tmp_path / "bad"), "--nproc", "0"]) == 2
     assert "--nproc 0; expected a process count >= 1" in capsys.readouterr().err
+    gpus = torch.cuda.device_count() if torch.cuda.is_available() else 0
+    more = str(max(2, gpus + 1))  # one process per GPU: one more is refused before the launch
+    assert main([*argv, str(tmp_path / "bad"), "--nproc", more, "--device", "cuda"]) == 2
+    err = capsys.readouterr().err
+    named = f"{more} training processes on CUDA need {more} GPUs" if gpus else "sees 0 CUDA GPU"
+    assert named in err and "--device cpu" in err
+    assert not (tmp_path / "bad").exists()
 
 
 def test_a_batch_that_does_not_split_over_the_processes_is_refused(monkeypatch):

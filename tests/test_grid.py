@@ -25,9 +25,10 @@ POLICIES = ("dp", "vfp")
 
 
 def _grid(dataset: str, out: Path, seeds: int = 2, **options) -> dict:
+    # on the CPU, where a cell's training is bitwise reproducible in any process
     config = CompareConfig(
         env_id="vfp/Avoiding-v0", policies=POLICIES, train_steps=15, train_seeds=seeds,
-        n_episodes=4, dataset_id=dataset, out=out, progress=False, **options,
+        n_episodes=4, dataset_id=dataset, out=out, progress=False, device="cpu", **options,
     )  # fmt: skip
     return compare(config).record
 
@@ -209,7 +210,7 @@ def _avoiding_cell(root: Path, dataset: str, steps: int):
     return Cell(
         "dp", str(root / "cells" / "dp"), "dp", 0, str(root / "ckpt"), "vfp/Avoiding-v0",
         {"n_episodes": 2, "seed": 10_000, "name": "dp"},
-        {"dataset_id": dataset, "steps": steps},
+        {"dataset_id": dataset, "steps": steps, "device": "cpu"},
     )  # fmt: skip
 
 

@@ -75,6 +75,9 @@ def tiny(name: str, seed: int = 0, **kw) -> policies.Policy:
 
 
 def quick(steps: int, **kw) -> policies.TrainConfig:
+    """A short run on the CPU (where training is bitwise reproducible) unless ``device`` says
+    otherwise: these tests hold on a GPU machine too; ``tests/test_cuda.py`` trains on CUDA."""
+    kw = {"device": "cpu", **kw}
     return policies.TrainConfig(
         steps=steps, batch_size=32, lr=1e-3, warmup_steps=0, progress=False, **kw
     )
@@ -210,15 +213,19 @@ def test_checkpoints_record_their_config_version(tmp_path):
 
 @pytest.mark.parametrize("name", NAMES)
 def test_resume_equals_uninterrupted_run(name, tmp_path):
-    full = policies.train(tiny(name), ToyDataset(), quick(6), out=tmp_path / "full")
+    check_resume_equals_uninterrupted_run(name, tmp_path, "cpu")
+
+
+def check_resume_equals_uninterrupted_run(name: str, tmp_path: Path, device: str) -> None:
+    full = policies.train(tiny(name), ToyDataset(), quick(6, device=device), out=tmp_path / "full")
     with pytest.raises(RuntimeError, match="simulated crash"):
         crashing = FailingAfter(4)
-        policies.train(tiny(name), crashing, quick(6, checkpoint_every=3), out=tmp_path / "r")
+        config = quick(6, checkpoint_every=3, device=device)
+        policies.train(tiny(name), crashing, config, out=tmp_path / "r")
     # the checkpoint of step 3 survived the crash and is loadable
     assert json.loads((tmp_path / "r" / "train_state" / "state.json").read_text())["step"] == 3
-    resumed = policies.train(
-        tiny(name), ToyDataset(), quick(6, checkpoint_every=3), out=tmp_path / "r", resume=True
-    )
+    config = quick(6, checkpoint_every=3, device=device)
+    resumed = policies.train(tiny(name), ToyDataset(), config, out=tmp_path / "r", resume=True)
     for key, value in full.state_dict().items():
         assert torch.equal(value, resumed.state_dict()[key]), key
     assert [h["step"] for h in resumed.train_history] == [3, 6]
@@ -467,6 +474,11 @@ def test_d3il_preset_sizes():
 def test_bimodal_toy_dp_and_vfp_commit_fm_averages():
     """The paper's averaging effect on a toy: one-step FM lands between the modes; DP and VFP
     sample both modes; VFP's argmax experts specialise on the modes."""
+    check_bimodal_toy("cpu")
+
+
+def check_bimodal_toy(device: str) -> None:
+    """:func:`test_bimodal_toy_dp_and_vfp_commit_fm_averages`, training on ``device``."""
     ds = ToyDataset()
     obs = torch.from_numpy(np.linspace(-1, 1, 400, dtype=np.float32)).reshape(-1, 1, 1)
     obs = obs.repeat(1, 2, 1)
@@ -474,9 +486,10 @@ def test_bimodal_toy_dp_and_vfp_commit_fm_averages():
     fractions, experts, spread = {}, {}, {}
     for name in ("dp", "fm", "vfp"):
         extra = dict(encoder_width=64, prior_width=64) if name == "vfp" else {}
-        policy = policies.train(tiny(name, **kw, **extra), ds, quick(500, seed=1))
-        gen = torch.Generator().manual_seed(0)
+        policy = policies.train(tiny(name, **kw, **extra), ds, quick(500, seed=1, device=device))
+        gen = torch.Generator(device=policy.device).manual_seed(0)
         actions, info = policy.predict_action_chunk(obs, generator=gen, return_info=True)
+        actions, info = actions.cpu(), {k: v.cpu() for k, v in info.items()}
         mean = actions.mean(dim=(1, 2))
         fractions[name] = [float((mean > 0.4).float().mean()), float((mean < -0.4).float().mean())]
         spread[name] = float(mean.abs().mean())
@@ -517,6 +530,13 @@ def test_unknown_names_and_fields_are_named():
         policies.make_policy("vfp", obs_dim=4, action_dim=2, prior="gauss")
     with pytest.raises(policies.ConfigError, match="exceeds horizon"):
         policies.make_policy("fp", obs_dim=4, action_dim=2, horizon=4, n_action_steps=8)
+
+
+def test_a_device_torch_cannot_train_on_is_named():
+    with pytest.raises(ValueError, match="device 'gpu' is not a torch device; expected 'cpu'"):
+        policies.train(tiny("dp"), ToyDataset(), quick(1, device="gpu"))
+    with pytest.raises(ValueError, match=r"device 'cuda:99', but torch sees \d+ CUDA GPU"):
+        policies.train(tiny("dp"), ToyDataset(), quick(1, device="cuda:99"))
 
 
 def test_wrong_observation_shape_is_named():
