@@ -103,6 +103,11 @@ class CompareConfig:
             if getattr(self, name) is not None:
                 check_int(name, getattr(self, name), 1, " (or None: the default)")
         check_int("first_train_seed", self.first_train_seed, 0)
+        if self.device is not None:
+            from policies.trainer import resolve_device
+
+            # a Ray cluster's workers may have GPUs its driver lacks: there, only the name
+            resolve_device(self.device, here=self.executor == "local")
 
 
 @dataclass

@@ -138,9 +138,10 @@ def make_optimizer(params: list[torch.nn.Parameter], config: TrainConfig) -> tor
     )
 
 
-def resolve_device(device: str | torch.device | None) -> torch.device:
+def resolve_device(device: str | torch.device | None, here: bool = True) -> torch.device:
     """``device`` as a ``torch.device``; None: "cuda" when available, else "cpu". ``ValueError``
-    for a name torch does not know and for CUDA where torch sees no (or not that) GPU."""
+    for a name torch does not know and, with ``here`` (the device is for this machine, not for a
+    cluster's workers), for CUDA where torch sees no (or not that) GPU."""
     if device is None:
         return torch.device("cuda" if torch.cuda.is_available() else "cpu")
     try:
@@ -149,7 +150,7 @@ def resolve_device(device: str | torch.device | None) -> torch.device:
         raise ValueError(
             f"device {device!r} is not a torch device; expected 'cpu', 'cuda' or 'cuda:N'"
         ) from None
-    if resolved.type == "cuda":
+    if here and resolved.type == "cuda":
         gpus = torch.cuda.device_count() if torch.cuda.is_available() else 0
         if gpus == 0 or (resolved.index or 0) >= gpus:
             raise ValueError(

@@ -78,9 +78,21 @@ def test_vfp_ablate_end_to_end(tmp_path):
     assert variant.config.n_action_steps == 8
 
 
-def test_compare_bad_input():
+def test_compare_bad_input(tmp_path, capsys):
     assert main(["compare", "--policies", "dp,nope", "--train-steps", "1"]) == 2
     assert main(["compare", "--env", "vfp/Nope-v0", "--checkpoints", "dp=/nonexistent"]) == 2
+    # a device this machine cannot train on fails before demos are generated or cells run
+    capsys.readouterr()
+    out = tmp_path / "device"
+    assert main(["compare", "--device", "gpu", "--train-steps", "1", "--out", str(out)]) == 2
+    assert "device 'gpu' is not a torch device" in capsys.readouterr().err
+    assert main(["compare", "--device", "cuda:99", "--train-steps", "1", "--out", str(out)]) == 2
+    assert "device 'cuda:99', but torch sees" in capsys.readouterr().err
+    assert not out.exists()
+    # a Ray cluster's workers may have the GPUs the driver lacks: there only the name is checked
+    from evaluation.compare import CompareConfig
+
+    assert CompareConfig(device="cuda:99", executor="ray").device == "cuda:99"
 
 
 def test_compare_sets_one_policys_config(avoiding_dataset, tmp_path, capsys):
