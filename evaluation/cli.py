@@ -287,6 +287,7 @@ def cmd_compare(args: argparse.Namespace) -> int:
         train_seeds=args.train_seeds,
         first_train_seed=args.first_train_seed,
         train_steps=args.train_steps,
+        budget_scale=args.budget_scale,
         checkpoints=checkpoints,
         video=args.video,
         out=args.out,
@@ -322,7 +323,7 @@ def _compare_suite(args: argparse.Namespace, policy_names: list[str]) -> int:
     compare_suite(
         args.suite, policies=policy_names, out=out, protocol=args.protocol,
         train_seeds=args.train_seeds, first_train_seed=args.first_train_seed,
-        train_steps=args.train_steps, preset=args.preset,
+        train_steps=args.train_steps, budget_scale=args.budget_scale, preset=args.preset,
         n_episodes=args.episodes, device=args.device,
         rollouts_per_context=args.rollouts_per_context, **_executor_args(args),
     )  # fmt: skip
@@ -358,13 +359,17 @@ def cmd_quickstart(args: argparse.Namespace) -> int:
 
     report = quickstart(
         out=args.out, train_steps=args.train_steps, n_episodes=args.episodes,
-        **_executor_args(args),
+        budget_scale=args.budget_scale, **_executor_args(args),
     )  # fmt: skip
     print(report.format())
     return 0
 
 
 POLICY_HELP = "dp | fp | fm | vfp, or module:Class of a policy of your own package"
+BUDGET_HELP = (
+    "every policy's training steps times this, their split (equal CPU time) kept: 0.5 runs in "
+    "about half the time and learns less (default 1)"
+)
 ENV_KWARGS_HELP = (
     "the env's arguments, e.g. num_boxes=6 (Sorting) or env_name=hammer (Meta-World/MT1 or "
     "vfp/MetaWorld-v0); values are read as JSON when they parse"
@@ -550,6 +555,7 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("--first-train-seed", type=int, default=0,
                    help="train seeds S, S+1, ... (add seeds to an earlier run)")  # fmt: skip
     c.add_argument("--train-steps", type=int, default=None)
+    c.add_argument("--budget-scale", type=float, default=1.0, help=BUDGET_HELP)
     c.add_argument("--checkpoints", nargs="*", metavar="POLICY=DIR[,DIR]")
     c.add_argument("--video", action="store_true", help="write a short mp4 per policy")
     c.add_argument("--out", type=Path, default=Path(CompareConfig.out), help="(suite: runs/SUITE)")
@@ -587,6 +593,7 @@ def build_parser() -> argparse.ArgumentParser:
     q = sub.add_parser("quickstart", help="the main job on vfp/Avoiding-v0, minutes on a laptop")
     q.add_argument("--out", type=Path, default=Path("runs/quickstart"))
     q.add_argument("--train-steps", type=int, default=None, help="override (for smoke runs)")
+    q.add_argument("--budget-scale", type=float, default=1.0, help=BUDGET_HELP)
     q.add_argument("--episodes", type=int, default=None, help="override evaluation rollouts")
     _add_executor(q, default_workers=str(QUICKSTART_WORKERS))
     q.set_defaults(func=cmd_quickstart)

@@ -64,6 +64,9 @@ class CompareConfig:
     machine, another day) adds seeds without retraining the first ones."""
     train_steps: int | None = None
     """Steps for EVERY policy (equal steps); None: the protocol's per-policy steps."""
+    budget_scale: float = 1.0
+    """Every policy's steps of the protocol times this (their split, equal CPU time, kept):
+    e.g. 0.5 for a run in half the time that learns less; not with ``train_steps``."""
     checkpoints: dict[str, list[str]] = field(default_factory=dict)
     """Policy name -> trained checkpoint dirs (one per seed) to evaluate instead of training."""
     video: bool = False
@@ -103,6 +106,14 @@ class CompareConfig:
             if getattr(self, name) is not None:
                 check_int(name, getattr(self, name), 1, " (or None: the default)")
         check_int("first_train_seed", self.first_train_seed, 0)
+        from policies.protocols import check_budget_scale
+
+        check_budget_scale(self.budget_scale)
+        if self.train_steps is not None and self.budget_scale != 1:
+            raise ValueError(
+                f"budget_scale={self.budget_scale!r} with train_steps={self.train_steps}: give "
+                "one of them (the protocol's steps scaled, or equal steps for every policy)"
+            )
         if self.device is not None:
             from policies.trainer import resolve_device
 
@@ -345,6 +356,8 @@ def plan_compare(config: CompareConfig | None = None) -> ComparePlan:
     )
     if cfg.train_steps:
         proto = replace(proto, train_steps=cfg.train_steps, policy_steps={})
+    if cfg.budget_scale != 1:
+        proto = proto.scaled(cfg.budget_scale)
     rollouts_per_context = cfg.rollouts_per_context or task.rollouts_per_context
     make_executor(cfg.executor, cfg.workers, cfg.address)
     out = Path(cfg.out)
@@ -423,6 +436,7 @@ def finish_compare(plan: ComparePlan, grid: GridRun) -> CompareReport:
     record = {
         "env_id": env_id,
         "protocol": proto.name,
+        "budget_scale": cfg.budget_scale,
         "dataset_id": plan.dataset_id,
         "preset": cfg.preset,
         "train_steps": {n: proto.steps_for(n) for n in cfg.policies if not checkpoints.get(n)},

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from dataclasses import replace
 from pathlib import Path
 
 from evaluation.compare import CompareConfig, CompareReport, compare
@@ -16,6 +17,7 @@ def quickstart(
     out: str | Path = "runs/quickstart",
     train_steps: int | None = None,
     n_episodes: int | None = None,
+    budget_scale: float = 1.0,
     progress: bool = True,
     executor: str = "local",
     workers: int | None = None,
@@ -24,7 +26,8 @@ def quickstart(
     """Generate the Avoiding demos (if absent), plot them, train DP, FlowPolicy and VFP with
     the ``d3il`` preset on the quickstart budget, evaluate all on the same seeds and write
     ``results.json``, the demo plot and the trajectory plot into ``out``; returns the report
-    (``print(report.format())`` shows the table). The three trainings run side by side on
+    (``print(report.format())`` shows the table). ``budget_scale`` scales every policy's steps
+    (``CompareConfig.budget_scale``). The three trainings run side by side on
     :data:`QUICKSTART_WORKERS` one-thread processes unless ``workers`` (or ``executor="ray"``)
     says otherwise; the table is the same either way."""
     import demos
@@ -33,19 +36,20 @@ def quickstart(
 
     out = Path(out)
     protocol = PROTOCOLS["quickstart"]
-    dataset_id = demos.ensure_dataset(QUICKSTART_ENV, protocol.n_demos, protocol.demo_seed)
-    print(f"demo trajectories: {plot_dataset(dataset_id, out / 'demos.png')}")
-    config = CompareConfig(
+    config = CompareConfig(  # first: bad arguments fail before any demos are generated
         env_id=QUICKSTART_ENV,
         policies=("dp", "fp", "vfp"),
         protocol=protocol.name,
         train_steps=train_steps,
+        budget_scale=budget_scale,
         n_episodes=n_episodes,
         out=out,
-        dataset_id=dataset_id,
         progress=progress,
         executor=executor,
         workers=workers if workers is not None or executor != "local" else QUICKSTART_WORKERS,
         address=address,
     )
+    dataset_id = demos.ensure_dataset(QUICKSTART_ENV, protocol.n_demos, protocol.demo_seed)
+    print(f"demo trajectories: {plot_dataset(dataset_id, out / 'demos.png')}")
+    config = replace(config, dataset_id=dataset_id)
     return compare(config)

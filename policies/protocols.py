@@ -9,7 +9,8 @@ dataset's training windows and runs :func:`policies.train`; ``vfp train`` calls 
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+import math
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -54,6 +55,27 @@ class Protocol:
     def steps_for(self, policy: str) -> int:
         """Training steps of ``policy`` under this protocol."""
         return self.policy_steps.get(policy, self.train_steps)
+
+    def scaled(self, factor: float) -> Protocol:
+        """This budget with every policy's steps times ``factor`` (rounded, at least 1): the
+        split between the policies, and so their equal CPU time, is kept."""
+        check_budget_scale(factor)
+
+        def scale(steps: int) -> int:
+            return max(1, round(steps * factor))
+
+        return replace(
+            self,
+            train_steps=scale(self.train_steps),
+            policy_steps={name: scale(steps) for name, steps in self.policy_steps.items()},
+        )
+
+
+def check_budget_scale(factor: Any) -> None:
+    """``ValueError`` unless ``factor`` is a finite number > 0 (a budget's scale)."""
+    number = isinstance(factor, (int, float)) and not isinstance(factor, bool)
+    if not (number and math.isfinite(factor) and factor > 0):
+        raise ValueError(f"budget_scale={factor!r}; expected a number > 0")
 
 
 DEFAULT_PROTOCOL = "standard"

@@ -271,3 +271,26 @@ def test_unknown_names_get_one_clear_error(tmp_path):
     with pytest.raises(ValueError, match="train_steps=0; expected an int >= 1"):
         CompareConfig(train_steps=0, out=tmp_path)
     assert not any(tmp_path.iterdir())  # nothing was written
+
+
+def test_budget_scale_scales_every_policys_steps_and_keeps_their_split(avoiding_dataset, tmp_path):
+    """``--budget-scale F``: the protocol's per-policy steps times F in every cell's training
+    specification; a bad factor, or one beside ``train_steps``, is refused before any work."""
+    from evaluation.compare import CompareConfig, plan_compare
+    from policies import get_protocol
+
+    proto = get_protocol("quickstart")
+    config = CompareConfig(
+        policies=("dp", "fp", "vfp"), protocol="quickstart", budget_scale=0.5,
+        dataset_id=avoiding_dataset, out=tmp_path, progress=False,
+    )  # fmt: skip
+    steps = {cell.policy: cell.train_kwargs["steps"] for cell in plan_compare(config).cells}
+    assert steps == {name: round(proto.steps_for(name) * 0.5) for name in ("dp", "fp", "vfp")}
+    assert steps["dp"] == 6000 and steps["fp"] == 3350 and steps["vfp"] == 2800
+    for bad in (0, -1.0, float("nan"), True):
+        with pytest.raises(ValueError, match="budget_scale=.*expected a number > 0"):
+            CompareConfig(budget_scale=bad)
+    with pytest.raises(ValueError, match="budget_scale=0.5 with train_steps=5: give one of"):
+        CompareConfig(budget_scale=0.5, train_steps=5)
+    assert main(["quickstart", "--budget-scale", "0", "--out", str(tmp_path / "q")]) == 2
+    assert not (tmp_path / "q").exists()  # refused before any demos or plots
