@@ -151,8 +151,8 @@ def resolve_device(device: str | torch.device | None, here: bool = True) -> torc
             f"device {device!r} is not a torch device; expected 'cpu', 'cuda' or 'cuda:N'"
         ) from None
     if here and resolved.type == "cuda":
-        gpus = torch.cuda.device_count() if torch.cuda.is_available() else 0
-        if gpus == 0 or (resolved.index or 0) >= gpus:
+        gpus = torch.cuda.device_count()  # 0 on a CPU build of torch or without a GPU
+        if (resolved.index or 0) >= gpus:
             raise ValueError(
                 f"device {device!r}, but torch sees {gpus} CUDA GPU(s) on this machine (torch "
                 f"{torch.__version__}); expected 'cpu' (--device cpu) or a GPU it has"
@@ -163,9 +163,8 @@ def resolve_device(device: str | torch.device | None, here: bool = True) -> torc
 def check_processes_fit(nproc: int, device: str | torch.device | None) -> None:
     """``ValueError`` unless ``nproc`` training processes on this machine fit ``device``: on
     CUDA each needs a GPU of its own (``LOCAL_RANK``); on the CPU any count does."""
-    device = resolve_device(device)
-    gpus = torch.cuda.device_count() if device.type == "cuda" else 0
-    if device.type == "cuda" and nproc > gpus:
+    gpus = torch.cuda.device_count()
+    if resolve_device(device).type == "cuda" and nproc > gpus:
         raise ValueError(
             f"{nproc} training processes on CUDA need {nproc} GPUs, but this machine has "
             f"{gpus}; expected at most one process per GPU (start fewer, or train on the CPU: "

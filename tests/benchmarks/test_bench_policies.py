@@ -59,19 +59,37 @@ def test_latency_ratios(batch, threads):
     """Every policy's ``predict_action_chunk`` (and VFP's prior draw) in alternation, 40 rounds
     of a block of predictions each, at ``threads`` torch threads."""
     with _torch_threads(THREADS[threads]):
-        calls = {}
+        _latency_ratios(batch, threads, f"batch {batch}, {THREADS[threads]} thread(s)")
+
+
+@needs_cuda
+@pytest.mark.parametrize("batch", [1, 64])
+def test_latency_ratios_cuda(batch):
+    """:func:`test_latency_ratios` on the GPU: 40 alternated rounds, each call synchronised;
+    also predictions/s."""
+    _latency_ratios(batch, "cuda", f"batch {batch}, CUDA", device="cuda", warmup=5)
+
+
+def _latency_ratios(batch: int, tag: str, label: str, device: str = "cpu", warmup: int = 2):
+    """Time every policy's prediction (and VFP's prior draw) in alternation on ``device`` and
+    report the latency ratios under ``label`` (on CUDA also each policy's predictions/s)."""
+    cuda = device == "cuda"
+    calls = {}
+    for name in policies.POLICY_NAMES:
+        policy = _policy(name, device).eval()
+        obs = (torch.rand(batch, policy.config.n_obs_steps, OBS_DIM) * 2 - 1).to(device)
+        calls[f"lat:{name}"] = _block(policy.predict_action_chunk, obs, BLOCK[batch], cuda)
+        if name == "vfp":
+            calls["lat:prior"] = _block(policy.sample_latent, obs, BLOCK[batch], cuda)
+    interleave({f"{k}:b{batch}:{tag}": f for k, f in calls.items()}, rounds=40, warmup=warmup)
+    lat = f"lat:{{}}:b{batch}:{tag}".format
+    ratio(f"{label}: DP latency / VFP latency", lat("dp"), lat("vfp"), 10.0)
+    ratio(f"{label}: VFP latency / FP latency", lat("vfp"), lat("fp"), 1.0)
+    ratio(f"{label}: VFP latency / FM latency", lat("vfp"), lat("fm"))
+    ratio(f"{label}: VFP prior share of latency", lat("prior"), lat("vfp"))
+    if cuda:
         for name in policies.POLICY_NAMES:
-            policy = _policy(name).eval()
-            obs = torch.rand(batch, policy.config.n_obs_steps, OBS_DIM) * 2 - 1
-            calls[f"lat:{name}"] = _block(policy.predict_action_chunk, obs, BLOCK[batch])
-            if name == "vfp":
-                calls["lat:prior"] = _block(policy.sample_latent, obs, BLOCK[batch])
-        interleave({f"{k}:b{batch}:{threads}": f for k, f in calls.items()}, rounds=40)
-    b, lat = f"batch {batch}, {THREADS[threads]} thread(s)", f"lat:{{}}:b{batch}:{threads}".format
-    ratio(f"{b}: DP latency / VFP latency", lat("dp"), lat("vfp"), 10.0)
-    ratio(f"{b}: VFP latency / FP latency", lat("vfp"), lat("fp"), 1.0)
-    ratio(f"{b}: VFP latency / FM latency", lat("vfp"), lat("fm"))
-    ratio(f"{b}: VFP prior share of latency", lat("prior"), lat("vfp"))
+            rate(f"{label}: {name} predictions/s", lat(name), BLOCK[batch])
 
 
 @contextmanager
@@ -85,44 +103,17 @@ def _torch_threads(n: int):
         torch.set_num_threads(before)
 
 
-def _block(fn, obs: torch.Tensor, n: int):
-    def run() -> None:
-        for _ in range(n):
-            fn(obs)
-
-    return run
-
-
-def _cuda_block(fn, obs: torch.Tensor, n: int):
-    """``n`` calls, each ending with its result copied to the host, as a control loop does
-    before the env can step (which waits for the GPU's work of that call)."""
+def _block(fn, obs: torch.Tensor, n: int, to_host: bool = False):
+    """``n`` calls of ``fn(obs)``; with ``to_host`` each result is copied to the host, as a
+    control loop does before the env can step (which waits for the GPU's work of that call)."""
 
     def run() -> None:
         for _ in range(n):
-            fn(obs).cpu()
+            out = fn(obs)
+            if to_host:
+                out.cpu()
 
     return run
-
-
-@needs_cuda
-@pytest.mark.parametrize("batch", [1, 64])
-def test_latency_ratios_cuda(batch):
-    """:func:`test_latency_ratios` on the GPU: 40 alternated rounds, each call synchronised."""
-    calls = {}
-    for name in policies.POLICY_NAMES:
-        policy = _policy(name, "cuda").eval()
-        obs = (torch.rand(batch, policy.config.n_obs_steps, OBS_DIM) * 2 - 1).cuda()
-        calls[f"lat:{name}"] = _cuda_block(policy.predict_action_chunk, obs, BLOCK[batch])
-        if name == "vfp":
-            calls["lat:prior"] = _cuda_block(policy.sample_latent, obs, BLOCK[batch])
-    interleave({f"{k}:b{batch}:cuda": f for k, f in calls.items()}, rounds=40, warmup=5)
-    b, lat = f"batch {batch}, CUDA", f"lat:{{}}:b{batch}:cuda".format
-    ratio(f"{b}: DP latency / VFP latency", lat("dp"), lat("vfp"), 10.0)
-    ratio(f"{b}: VFP latency / FP latency", lat("vfp"), lat("fp"), 1.0)
-    ratio(f"{b}: VFP latency / FM latency", lat("vfp"), lat("fm"))
-    ratio(f"{b}: VFP prior share of latency", lat("prior"), lat("vfp"))
-    for name in policies.POLICY_NAMES:
-        rate(f"{b}: {name} predictions/s", lat(name), BLOCK[batch])
 
 
 @pytest.mark.parametrize("batch", [1, 64])
@@ -173,19 +164,20 @@ def _training_step(name: str, device: str = "cpu"):
 def test_training_step_ratios(threads):
     """Every policy's training step in alternation, 40 rounds, at ``threads`` torch threads."""
     with _torch_threads(THREADS[threads]):
-        steps = {f"train:{name}:{threads}": _training_step(name) for name in policies.POLICY_NAMES}
-        interleave(steps, rounds=40, warmup=3)
-    t = f"training step, {THREADS[threads]} thread(s)"
-    ratio(f"{t}: VFP / FP", f"train:vfp:{threads}", f"train:fp:{threads}", 1.5)
-    ratio(f"{t}: DP / FP", f"train:dp:{threads}", f"train:fp:{threads}")
+        _training_step_ratios(threads, f"training step, {THREADS[threads]} thread(s)", "cpu", 3)
 
 
 @needs_cuda
 def test_training_step_ratios_cuda():
     """:func:`test_training_step_ratios` on the GPU, each step synchronised; also steps/s."""
-    steps = {f"train:{name}:cuda": _training_step(name, "cuda") for name in policies.POLICY_NAMES}
-    interleave(steps, rounds=40, warmup=5)
-    ratio("training step, CUDA: VFP / FP", "train:vfp:cuda", "train:fp:cuda", 1.5)
-    ratio("training step, CUDA: DP / FP", "train:dp:cuda", "train:fp:cuda")
-    for name in policies.POLICY_NAMES:
-        rate(f"training step, CUDA: {name} steps/s (batch {BATCH})", f"train:{name}:cuda", 1)
+    _training_step_ratios("cuda", "training step, CUDA", "cuda", 5)
+
+
+def _training_step_ratios(tag: str, label: str, device: str, warmup: int) -> None:
+    steps = {f"train:{n}:{tag}": _training_step(n, device) for n in policies.POLICY_NAMES}
+    interleave(steps, rounds=40, warmup=warmup)
+    ratio(f"{label}: VFP / FP", f"train:vfp:{tag}", f"train:fp:{tag}", 1.5)
+    ratio(f"{label}: DP / FP", f"train:dp:{tag}", f"train:fp:{tag}")
+    if device == "cuda":
+        for name in policies.POLICY_NAMES:
+            rate(f"{label}: {name} steps/s (batch {BATCH})", f"train:{name}:{tag}", 1)
